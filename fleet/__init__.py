@@ -1,0 +1,1 @@
+"""The ground-station side: links, vehicles, the mission loop, MQTT, MCAP logs (asyncio)."""

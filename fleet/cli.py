@@ -1,0 +1,65 @@
+"""`agrifleet` command line: one sub-command per verb; each handler lives with the code it drives.
+
+Handlers are imported only when their verb runs, so `agrifleet scenario check` does not pay
+for torch start-up of verbs it does not use.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+
+def _scenario_check(args: argparse.Namespace) -> int:
+    from sim.report import scenario_report
+    from sim.scenario import ScenarioError, load_scenario
+
+    status = 0
+    for path in args.paths:
+        try:
+            scenario = load_scenario(path)
+        except ScenarioError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            status = 1
+            continue
+        print(scenario_report(scenario))
+    return status
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="agrifleet",
+        description="Fly, replay, train and evaluate multi-UAV data-collection missions.",
+    )
+    verbs = parser.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    scenario = verbs.add_parser("scenario", help="inspect scenario files")
+    scenario_verbs = scenario.add_subparsers(dest="scenario_verb", required=True, metavar="ACTION")
+    check = scenario_verbs.add_parser("check", help="validate scenario files and print their derived figures")
+    check.add_argument("paths", nargs="+", metavar="PATH", help="scenario TOML file(s)")
+    check.set_defaults(handler=_scenario_check)
+
+    # --- verbs added by other modules below this line (keep one block per verb) ---
+
+    plan = verbs.add_parser("plan", help="classical planner: tours per UAV, measured completion steps and the lower bound")
+    plan.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
+    plan.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    plan.add_argument("--plot", default=None, metavar="FILE", help="draw the planner's trajectories (PNG)")
+    plan.add_argument("--seed", type=int, default=0, help="env seed of the measured episode")
+    plan.set_defaults(handler=lambda args: __import__("policies.planner_cli", fromlist=["cli_main"]).cli_main(args))
+
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.handler(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,1 @@
+"""The brains: actor and critics, SAC/DDPG learners, training, evaluation, the planner."""

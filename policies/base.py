@@ -1,0 +1,31 @@
+"""What every policy the fleet can fly offers: deterministic actions from observations.
+
+Learned actors use only the local observation o_k (decentralised execution); the classical
+planner also reads the sensors' remaining data, which the fleet's ledger and the env both
+know. Both calls are deterministic: evaluation and flight never sample.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol
+
+import torch
+
+
+class Policy(Protocol):
+    name: str
+    """Short identity for logs and summaries, e.g. 'matrs:benchmark-10mb' or 'planner'."""
+
+    def reset(self) -> None:
+        """Forget any per-episode state (a planner's tour progress); call before each episode."""
+
+    def act(self, obs: torch.Tensor, remaining_bits: torch.Tensor) -> torch.Tensor:
+        """Actions for all agents of E copies: obs [E, K, 5+3N] normalised, remaining [E, N]
+        → actions [E, K, 2] in [-1, 1]."""
+
+    def act_agent(self, agent: int, obs: torch.Tensor, remaining_bits: torch.Tensor) -> torch.Tensor:
+        """Action of one agent `agent` from its own observation [5+3N] and remaining [N] → [2].
+
+        The fleet calls this from one loop per vehicle; it must equal row `agent` of `act`
+        for the same inputs.
+        """
