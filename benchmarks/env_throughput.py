@@ -20,8 +20,8 @@ from sim.env import initial_state, transition
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def batched_rate(scenario: sim.Scenario, num_envs: int, seconds: float) -> float:
-    env = sim.make_env(scenario, num_envs=num_envs)
+def batched_rate(scenario: sim.Scenario, num_envs: int, seconds: float, compile: bool = False) -> float:
+    env = sim.make_env(scenario, num_envs=num_envs, compile=compile)
     env.reset(0)
     gen = torch.Generator().manual_seed(0)
     actions = [torch.rand(num_envs, scenario.num_uavs, 2, generator=gen) * 2 - 1 for _ in range(16)]
@@ -55,6 +55,7 @@ def main() -> None:
     parser.add_argument("--scenario", default=str(ROOT / "scenarios" / "benchmark-10mb.toml"))
     parser.add_argument("--seconds", type=float, default=3.0, help="measuring time per row")
     parser.add_argument("--quick", action="store_true", help="0.5 s per row")
+    parser.add_argument("--compile", action="store_true", help="also measure torch.compile'd steps (~30 s compile per E)")
     args = parser.parse_args()
     seconds = 0.5 if args.quick else args.seconds
     scenario = sim.load_scenario(args.scenario)
@@ -66,6 +67,10 @@ def main() -> None:
     for num_envs in (1, 64, 1024, 4096):
         rate = batched_rate(scenario, num_envs, seconds)
         print(f"  {num_envs:>6} {rate:>15,.0f} {rate / baseline:>10.1f}x")
+    if args.compile:
+        for num_envs in (1024, 4096):
+            rate = batched_rate(scenario, num_envs, seconds, compile=True)
+            print(f"  {num_envs:>6} {rate:>15,.0f} {rate / baseline:>10.1f}x  (torch.compile)")
 
 
 if __name__ == "__main__":

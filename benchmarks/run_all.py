@@ -1,7 +1,9 @@
 """`make bench`: run every benchmark in this folder in turn and print their figures.
 
 Each benchmark measures its own baseline in the same run and prints the ratio; pass
-`--quick` to run each in its short mode.
+`--quick` to run each in its short mode. They run as modules (`python -m
+benchmarks.NAME`), since `benchmarks/logging.py` would shadow the standard library's
+`logging` for a script started from inside this folder.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ def main() -> int:
         if not script.exists():
             continue
         print(f"\n=== {name} ===", flush=True)
-        if subprocess.run([sys.executable, str(script), *extra], cwd=HERE.parent).returncode != 0:
+        if subprocess.run([sys.executable, "-m", f"benchmarks.{name}", *extra], cwd=HERE.parent).returncode != 0:
             failed.append(name)
     if failed:
         print(f"\nbenchmarks that failed: {', '.join(failed)}", file=sys.stderr)

@@ -42,6 +42,24 @@ def build_parser() -> argparse.ArgumentParser:
 
     # --- verbs added by other modules below this line (keep one block per verb) ---
 
+    mock = verbs.add_parser("mock", help="run K mock MAVLink autopilots (PX4 or ArduPilot) until Ctrl-C")
+    mock.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file (start points, origin, energy)")
+    mock.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
+    mock.add_argument("--vehicles", type=int, default=None, metavar="K", help="how many (default: the scenario's K)")
+    mock.add_argument("--base-port", type=int, default=14540, help="vehicle i sends to 127.0.0.1:BASE+i (default 14540)")
+    mock.add_argument("--gcs", default=None, metavar="HOST:PORT", help="second link per vehicle, e.g. 127.0.0.1:14550")
+    mock.add_argument("--speedup", type=float, default=1.0, metavar="X", help="simulated seconds per real second")
+    mock.add_argument("--loss", type=float, default=0.0, metavar="PCT", help="packet loss, percent, each direction")
+    mock.add_argument("--latency-ms", type=float, default=0.0, metavar="MS", help="added one-way latency")
+    mock.add_argument("--cut-at", type=float, default=None, metavar="T", help="cut every link at T s")
+    mock.add_argument("--restore-at", type=float, default=None, metavar="T2", help="restore the links at T2 s")
+    mock.add_argument("--gps-loss-at", type=float, default=None, metavar="T", help="GPS fix lost at T s")
+    mock.add_argument("--wind", default=None, metavar="N,E", help="constant drift north,east in m/s")
+    mock.add_argument("--drain", type=float, default=1.0, metavar="F", help="battery drain factor")
+    mock.add_argument("--vehicle-fault", action="append", metavar="I:KEY=VAL[:KEY=VAL]",
+                      help="faults for vehicle I only (keys: loss, latency-ms, cut-at, restore-at, gps-loss-at, wind, drain)")
+    mock.set_defaults(handler=lambda args: __import__("sim.autopilot.cli", fromlist=["cli_main"]).cli_main(args))
+
     plan = verbs.add_parser("plan", help="classical planner: tours per UAV, measured completion steps and the lower bound")
     plan.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
     plan.add_argument("--json", action="store_true", help="print the result as one JSON object")

@@ -147,6 +147,7 @@ class BatchedEnv:
         device: str | torch.device = "cpu",
         start_jitter_m: float = 0.0,
         dtype: torch.dtype = torch.float32,
+        compile: bool = False,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
@@ -160,6 +161,9 @@ class BatchedEnv:
         self.total_bits = float(scenario.total_bits)
         self._generator = torch.Generator(device=self.device)
         self.state = self._fresh(num_envs)
+        # torch.compile fuses the step's elementwise passes into a few kernels: worth its
+        # ~30 s start-up only for long runs with thousands of copies.
+        self._transition = torch.compile(transition, dynamic=False) if compile else transition
 
     @property
     def num_agents(self) -> int:
@@ -201,7 +205,7 @@ class BatchedEnv:
         return actions.clamp(-1.0, 1.0)
 
     def step(self, actions: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
-        result = transition(self.state, self._check_actions(actions), self.scenario, self.sensor_xy_m)
+        result = self._transition(self.state, self._check_actions(actions), self.scenario, self.sensor_xy_m)
         state = result.state
         final_obs = self.observe(state)
         done = result.terminated | result.truncated
@@ -228,10 +232,14 @@ class BatchedEnv:
 
 
 def make_env(
-    scenario: Scenario, num_envs: int = 1, device: str | torch.device = "cpu", start_jitter_m: float = 0.0
+    scenario: Scenario,
+    num_envs: int = 1,
+    device: str | torch.device = "cpu",
+    start_jitter_m: float = 0.0,
+    compile: bool = False,
 ) -> BatchedEnv:
     """E independent copies of `scenario` stepped at once on torch tensors."""
-    return BatchedEnv(scenario, num_envs=num_envs, device=device, start_jitter_m=start_jitter_m)
+    return BatchedEnv(scenario, num_envs=num_envs, device=device, start_jitter_m=start_jitter_m, compile=compile)
 
 
 __all__ = ["BatchedEnv", "StepResult", "WorldState", "initial_state", "make_env", "observe_state", "transition"]

@@ -269,3 +269,16 @@ def test_start_jitter_is_seeded(benchmark):
     b = sim.make_env(benchmark, num_envs=3, start_jitter_m=2.0)
     assert torch.equal(a.reset(9), b.reset(9))
     assert not torch.equal(a.reset(9), a.reset(10))
+
+
+@pytest.mark.slow
+def test_compiled_step_equals_eager_step(benchmark):
+    eager = sim.make_env(benchmark, num_envs=8)
+    compiled = sim.make_env(benchmark, num_envs=8, compile=True)
+    eager.reset(0), compiled.reset(0)
+    gen = torch.Generator().manual_seed(1)
+    for _ in range(5):
+        a = torch.rand(8, 3, 2, generator=gen) * 2 - 1
+        oe, re, *_ = eager.step(a)
+        oc, rc, *_ = compiled.step(a)
+        assert torch.allclose(oe, oc, atol=1e-5) and torch.allclose(re, rc, atol=1e-4)

@@ -1,0 +1,179 @@
+"""`agrifleet mock SCENARIO ...`: run K mock autopilots and print one status line per vehicle.
+
+The options are declared in `fleet/cli.py` (the parser stays import-light); this module turns
+them into `Faults`, runs the fleet until Ctrl-C and prints its state about once a second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import math
+import sys
+from typing import Any, TextIO
+
+from sim.autopilot.clock import ScaledClock
+from sim.autopilot.faults import Faults
+from sim.autopilot.server import MockFleet
+from sim.scenario import ScenarioError, load_scenario
+
+STATUS_PERIOD_S = 1.0
+
+
+class OptionError(ValueError):
+    """A command-line value that cannot be used; the message names the option."""
+
+
+def _numbers(text: str, count: int, option: str) -> tuple[float, ...]:
+    parts = text.split(",")
+    try:
+        values = tuple(float(p) for p in parts)
+    except ValueError:
+        values = ()
+    if len(values) != count or not all(math.isfinite(v) for v in values):
+        raise OptionError(f"{option}: expected {count} comma-separated numbers, got {text!r}")
+    return values
+
+
+def faults_from_options(
+    loss_pct: float = 0.0,
+    latency_ms: float = 0.0,
+    cut_at: float | None = None,
+    restore_at: float | None = None,
+    gps_loss_at: float | None = None,
+    wind: str | None = None,
+    drain: float = 1.0,
+    option_prefix: str = "--",
+) -> Faults:
+    """Faults from CLI-style values; OptionError names the option that is wrong."""
+    if restore_at is not None and cut_at is None:
+        raise OptionError(f"{option_prefix}restore-at needs {option_prefix}cut-at")
+    wind_ne = (0.0, 0.0) if wind is None else _numbers(wind, 2, f"{option_prefix}wind")
+    if not 0.0 <= loss_pct <= 100.0:
+        raise OptionError(f"{option_prefix}loss: must be a percentage 0..100, got {loss_pct:g}")
+    try:
+        return Faults(
+            packet_loss=loss_pct / 100.0,
+            latency_s=latency_ms / 1000.0,
+            link_cut_s=None if cut_at is None else (cut_at, restore_at),
+            gps_loss_s=gps_loss_at,
+            wind_ne_mps=(wind_ne[0], wind_ne[1]),
+            battery_drain_factor=drain,
+        )
+    except ValueError as exc:
+        raise OptionError(f"{option_prefix}fault options: {exc}") from None
+
+
+_VEHICLE_FAULT_KEYS = {
+    "loss": ("loss_pct", float),
+    "latency-ms": ("latency_ms", float),
+    "cut-at": ("cut_at", float),
+    "restore-at": ("restore_at", float),
+    "gps-loss-at": ("gps_loss_at", float),
+    "wind": ("wind", str),
+    "drain": ("drain", float),
+}
+
+
+def vehicle_fault(text: str, base: dict[str, Any], num_vehicles: int) -> tuple[int, Faults]:
+    """`I:key=value[:key=value...]` (keys as the global options) → (vehicle index, Faults)."""
+    head, _, rest = text.partition(":")
+    try:
+        index = int(head)
+    except ValueError:
+        raise OptionError(f"--vehicle-fault {text!r}: must start with a vehicle index, e.g. 1:loss=20") from None
+    if not 0 <= index < num_vehicles:
+        raise OptionError(f"--vehicle-fault {text!r}: vehicle {index} does not exist (0..{num_vehicles - 1})")
+    values = dict(base)
+    for item in filter(None, rest.split(":")):
+        key, eq, value = item.partition("=")
+        if not eq or key not in _VEHICLE_FAULT_KEYS:
+            raise OptionError(f"--vehicle-fault {text!r}: {item!r} is not key=value with key one of {', '.join(_VEHICLE_FAULT_KEYS)}")
+        name, kind = _VEHICLE_FAULT_KEYS[key]
+        try:
+            values[name] = kind(value)
+        except ValueError:
+            raise OptionError(f"--vehicle-fault {text!r}: {key} must be a number, got {value!r}") from None
+    return index, faults_from_options(**values, option_prefix=f"--vehicle-fault {index}:")
+
+
+def parse_host_port(text: str) -> tuple[str, int]:
+    host, sep, port = text.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise OptionError(f"--gcs: expected HOST:PORT, got {text!r}")
+    return host, int(port)
+
+
+def status_line(snapshot: dict[str, Any]) -> str:
+    """One vehicle's state in one line: mode, arming, position, height, battery, link counts."""
+    n, e, _ = snapshot["position_ned_m"]
+    links = snapshot["links"]
+    rx = sum(link.get("rx", 0) for link in links)
+    tx = sum(link.get("tx", 0) for link in links)
+    lost = sum(link.get("rx_lost", 0) + link.get("tx_lost", 0) + link.get("rx_cut", 0) + link.get("tx_cut", 0) for link in links)
+    dropped = sum(snapshot["drops"].values())
+    return (
+        f"#{snapshot['system_id']:<3d} {snapshot['mode']:<13s} {'ARMED   ' if snapshot['armed'] else 'disarmed'} "
+        f"{snapshot['landed_state']:<9s} N {n:7.1f} E {e:7.1f} h {snapshot['height_m']:5.1f} m  "
+        f"batt {100 * snapshot['battery_fraction']:5.1f}% {snapshot['battery_voltage_v']:5.2f} V  "
+        f"gps {'3D ' if snapshot['gps_fix'] else 'NO '} rx {rx} tx {tx} faulted {lost} dropped {dropped}"
+    )
+
+
+async def _serve(mocks: MockFleet, out: TextIO) -> None:
+    async with mocks:
+        first, last = mocks.port_of(0), mocks.port_of(len(mocks.vehicles) - 1)
+        print(
+            f"{len(mocks.vehicles)} {mocks.personality.name} mock(s) sending to {mocks.host}:{first}..{last}"
+            f"{f' and {mocks.gcs[0]}:{mocks.gcs[1]}' if mocks.gcs else ''} at {mocks.clock.speedup:g}x; Ctrl-C stops",
+            file=out,
+            flush=True,
+        )
+        while True:
+            await asyncio.sleep(STATUS_PERIOD_S)
+            print(f"t = {mocks.clock.now():8.1f} s", file=out)
+            for vehicle in mocks.vehicles:
+                print("  " + status_line(vehicle.snapshot()), file=out)
+            out.flush()
+
+
+def cli_main(args: argparse.Namespace) -> int:
+    try:
+        scenario = load_scenario(args.scenario)
+    except ScenarioError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    count = scenario.num_uavs if args.vehicles is None else args.vehicles
+    try:
+        if not 1 <= count <= 250:
+            raise OptionError(f"--vehicles: must be 1..250, got {count}")
+        if not (math.isfinite(args.speedup) and args.speedup > 0):
+            raise OptionError(f"--speedup: must be > 0, got {args.speedup:g}")
+        base = {
+            "loss_pct": args.loss, "latency_ms": args.latency_ms, "cut_at": args.cut_at,
+            "restore_at": args.restore_at, "gps_loss_at": args.gps_loss_at, "wind": args.wind, "drain": args.drain,
+        }
+        common = faults_from_options(**base)
+        faults = {i: common for i in range(count)}
+        for text in args.vehicle_fault or []:
+            index, fault = vehicle_fault(text, base, count)
+            faults[index] = fault
+        gcs = parse_host_port(args.gcs) if args.gcs else None
+        mocks = MockFleet(
+            scenario, autopilot=args.autopilot, num_vehicles=count, base_port=args.base_port,
+            gcs=gcs, clock=ScaledClock(args.speedup), faults=faults,
+        )
+    except (OptionError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    try:
+        asyncio.run(_serve(mocks, sys.stdout))
+    except KeyboardInterrupt:
+        print("stopped", file=sys.stderr)
+    except OSError as exc:
+        print(f"error: cannot open UDP sockets on {args.base_port}: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+__all__ = ["cli_main", "faults_from_options", "status_line", "vehicle_fault"]

@@ -1,0 +1,52 @@
+"""Faults a test or the CLI injects into one mock vehicle: its links, its GPS, wind, battery."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class Faults:
+    """What goes wrong with one vehicle; times are `ScaledClock` seconds (clock.now() values).
+
+    Frozen, so swapping a vehicle's whole `Faults` from another thread is one atomic store.
+    """
+
+    packet_loss: float = 0.0
+    """Fraction 0..1 of frames dropped, each direction independently."""
+    latency_s: float = 0.0
+    """Delay added to every frame, each direction (one way), clock seconds."""
+    link_cut_s: tuple[float, float | None] | None = None
+    """(t, t2): every link is silent from t until t2 (None: never back)."""
+    gps_loss_s: float | None = None
+    """From this time on the GPS has no fix."""
+    wind_ne_mps: tuple[float, float] = (0.0, 0.0)
+    """Constant drift (north, east) added to the ground velocity while airborne."""
+    battery_drain_factor: float = 1.0
+    """Multiplies the propulsion energy drawn from the battery."""
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.packet_loss <= 1.0:
+            raise ValueError(f"Faults.packet_loss must be in [0, 1], got {self.packet_loss!r}")
+        if not (math.isfinite(self.latency_s) and self.latency_s >= 0.0):
+            raise ValueError(f"Faults.latency_s must be finite and >= 0, got {self.latency_s!r}")
+        if self.link_cut_s is not None:
+            start, end = self.link_cut_s
+            if not math.isfinite(start) or (end is not None and not end > start):
+                raise ValueError(f"Faults.link_cut_s must be (t, t2 > t) or (t, None), got {self.link_cut_s!r}")
+        if self.gps_loss_s is not None and not math.isfinite(self.gps_loss_s):
+            raise ValueError(f"Faults.gps_loss_s must be finite, got {self.gps_loss_s!r}")
+        if len(self.wind_ne_mps) != 2 or not all(math.isfinite(w) for w in self.wind_ne_mps):
+            raise ValueError(f"Faults.wind_ne_mps must be two finite numbers (north, east), got {self.wind_ne_mps!r}")
+        if not (math.isfinite(self.battery_drain_factor) and self.battery_drain_factor > 0.0):
+            raise ValueError(f"Faults.battery_drain_factor must be > 0, got {self.battery_drain_factor!r}")
+
+    def link_cut_at(self, t: float) -> bool:
+        if self.link_cut_s is None:
+            return False
+        start, end = self.link_cut_s
+        return t >= start and (end is None or t < end)
+
+    def gps_lost_at(self, t: float) -> bool:
+        return self.gps_loss_s is not None and t >= self.gps_loss_s

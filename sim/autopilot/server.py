@@ -1,0 +1,266 @@
+"""K mock autopilots in one process: their UDP links, injected link faults, one tick loop.
+
+PX4 SITL's convention: vehicle i (0-based) has system id i+1 and sends from its own UDP
+socket to host:(base_port + i), where a client listens (`udpin`); it answers to the address
+packets come from. An optional second link per vehicle goes to a ground station.
+Everything runs as tasks in the caller's event loop (`async with`), or in a loop of its own
+in a daemon thread (`running_in_thread`) for synchronous tests and the CLI.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import dataclasses
+import random
+import socket
+import threading
+from collections import Counter
+from collections.abc import Iterator
+from dataclasses import dataclass
+from types import TracebackType
+
+import numpy as np
+
+from sim.autopilot.clock import ScaledClock
+from sim.autopilot.faults import Faults
+from sim.autopilot.frames import FrameReader
+from sim.autopilot.personality import personality
+from sim.autopilot.vehicle import MockVehicle
+from sim.scenario import Scenario
+
+RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
+"""SO_RCVBUF asked for: a burst of commands must reach the parser, not die in the kernel."""
+TICK_S = 0.02
+"""Physics and telemetry tick in clock seconds (50 Hz) ..."""
+MIN_REAL_TICK_S = 0.004
+"""... but never more often than every 4 ms of real time, so a high speedup thins the
+telemetry (fewer messages per simulated second) instead of starving the CPU."""
+
+
+class UdpLink(asyncio.DatagramProtocol):
+    """One vehicle's socket to one peer, with that vehicle's injected loss, latency and cuts."""
+
+    def __init__(self, vehicle: MockVehicle, peer: tuple[str, int], clock: ScaledClock, seed: int) -> None:
+        self.vehicle = vehicle
+        self.peer = peer
+        self.clock = clock
+        self.reader = FrameReader()
+        self.counters: Counter[str] = Counter()
+        self.transport: asyncio.DatagramTransport | None = None
+        self._rng = random.Random(seed)
+        self._loop: asyncio.AbstractEventLoop | None = None
+
+    def connection_made(self, transport: asyncio.BaseTransport) -> None:
+        self.transport = transport  # type: ignore[assignment]
+        self._loop = asyncio.get_running_loop()
+
+    def _fault(self, direction: str) -> bool:
+        """True when the injected faults swallow this frame (and count it)."""
+        faults = self.vehicle.faults
+        if faults.link_cut_at(self.clock.now()):
+            self.counters[f"{direction}_cut"] += 1
+            return True
+        if faults.packet_loss > 0.0 and self._rng.random() < faults.packet_loss:
+            self.counters[f"{direction}_lost"] += 1
+            return True
+        return False
+
+    def send(self, frame: bytes) -> None:
+        if self.transport is None or self._fault("tx"):
+            return
+        self.counters["tx"] += 1
+        latency = self.vehicle.faults.latency_s
+        if latency > 0.0 and self._loop is not None:
+            self._loop.call_later(self.clock.real_seconds(latency), self._sendto, frame, self.peer)
+        else:
+            self._sendto(frame, self.peer)
+
+    def _sendto(self, frame: bytes, peer: tuple[str, int]) -> None:
+        if self.transport is not None and not self.transport.is_closing():
+            self.transport.sendto(frame, peer)
+
+    def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
+        if self._fault("rx"):
+            return
+        self.counters["rx"] += 1
+        # Answer to wherever the client speaks from (PX4 SITL learns its partner the same way).
+        self.peer = addr
+        latency = self.vehicle.faults.latency_s
+        if latency > 0.0 and self._loop is not None:
+            self._loop.call_later(self.clock.real_seconds(latency), self.vehicle.receive, data, self)
+        else:
+            self.vehicle.receive(data, self)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port-unreachable while no client listens yet: normal, and not fatal.
+        self.counters["socket_errors"] += 1
+
+
+@dataclass
+class TickStats:
+    """How well the tick loop keeps its deadlines (for the benchmark)."""
+
+    ticks: int = 0
+    late_ticks: int = 0
+    """Ticks that started more than one tick period late."""
+    lateness_sum_s: float = 0.0
+    lateness_max_s: float = 0.0
+
+
+class MockFleet:
+    """K simulated autopilots speaking MAVLink 2 over UDP (see the module docstring)."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        autopilot: str = "px4",
+        num_vehicles: int | None = None,
+        base_port: int = 14540,
+        host: str = "127.0.0.1",
+        gcs: tuple[str, int] | None = None,
+        clock: ScaledClock | None = None,
+        faults: dict[int, Faults] | None = None,
+    ) -> None:
+        count = scenario.num_uavs if num_vehicles is None else num_vehicles
+        if not 1 <= count <= 250:
+            raise ValueError(f"num_vehicles must be 1..250 (MAVLink system ids), got {count}")
+        if not (1 <= base_port and base_port + count - 1 <= 65535):
+            raise ValueError(f"base_port {base_port} + {count} vehicles leaves the UDP port range")
+        faults = dict(faults or {})
+        for i in faults:
+            if not 0 <= i < count:
+                raise ValueError(f"faults given for vehicle {i}, but there are vehicles 0..{count - 1}")
+        self.scenario = scenario if count <= scenario.num_uavs else _with_more_starts(scenario, count)
+        self.personality = personality(autopilot)
+        self.base_port = base_port
+        self.host = host
+        self.gcs = gcs
+        self.clock = clock if clock is not None else ScaledClock(1.0)
+        self.tick_s = max(TICK_S, MIN_REAL_TICK_S * self.clock.speedup)
+        self.vehicles = [
+            MockVehicle(i, self.scenario, self.personality, self.clock, faults.get(i, Faults())) for i in range(count)
+        ]
+        self.tick_stats = TickStats()
+        self._transports: list[asyncio.DatagramTransport] = []
+        self._task: asyncio.Task[None] | None = None
+
+    def set_faults(self, index: int, faults: Faults) -> None:
+        """Replace vehicle `index`'s faults now; safe from any thread (one reference store)."""
+        self.vehicles[index].faults = faults
+
+    def port_of(self, index: int) -> int:
+        return self.base_port + index
+
+    async def __aenter__(self) -> MockFleet:
+        loop = asyncio.get_running_loop()
+        try:
+            for vehicle in self.vehicles:
+                peers = [(self.host, self.port_of(vehicle.index))]
+                if self.gcs is not None:
+                    peers.append(self.gcs)
+                for k, peer in enumerate(peers):
+                    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, RECEIVE_BUFFER_BYTES)
+                    sock.bind((self.host if k == 0 else _bind_address_for(peer[0]), 0))
+                    sock.setblocking(False)
+                    link = UdpLink(vehicle, peer, self.clock, seed=vehicle.system_id * 7919 + k)
+                    transport, _ = await loop.create_datagram_endpoint(lambda link=link: link, sock=sock)
+                    self._transports.append(transport)
+                    vehicle.links.append(link)
+        except BaseException:
+            self._close()
+            raise
+        self._task = asyncio.create_task(self._run(), name="mock-autopilot-ticks")
+        return self
+
+    async def __aexit__(
+        self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
+    ) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+        self._close()
+
+    def _close(self) -> None:
+        for transport in self._transports:
+            transport.close()
+        self._transports.clear()
+        for vehicle in self.vehicles:
+            vehicle.links.clear()
+
+    async def _run(self) -> None:
+        clock, stats = self.clock, self.tick_stats
+        deadline = clock.now()
+        while True:
+            deadline += self.tick_s
+            await clock.sleep_until(deadline)
+            now = clock.now()
+            lateness = max(now - deadline, 0.0)
+            stats.ticks += 1
+            stats.lateness_sum_s += lateness
+            stats.lateness_max_s = max(stats.lateness_max_s, lateness)
+            if lateness > self.tick_s:
+                stats.late_ticks += 1
+                # Fallen behind: restart the schedule from now rather than run a burst of ticks.
+                deadline = now
+            for vehicle in self.vehicles:
+                vehicle.tick(now)
+
+    @contextlib.contextmanager
+    def running_in_thread(self) -> Iterator[MockFleet]:
+        """Run the fleet in its own event loop in a daemon thread for the `with` block."""
+        started = threading.Event()
+        failure: list[BaseException] = []
+        holder: dict[str, object] = {}
+
+        async def main() -> None:
+            stop = asyncio.Event()
+            holder["loop"], holder["stop"] = asyncio.get_running_loop(), stop
+            async with self:
+                started.set()
+                await stop.wait()
+
+        def run() -> None:
+            try:
+                asyncio.run(main())
+            except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+                failure.append(exc)
+            finally:
+                started.set()
+
+        thread = threading.Thread(target=run, name="mock-autopilots", daemon=True)
+        thread.start()
+        started.wait()
+        if failure:
+            raise failure[0]
+        try:
+            yield self
+        finally:
+            loop, stop = holder["loop"], holder["stop"]
+            assert isinstance(loop, asyncio.AbstractEventLoop) and isinstance(stop, asyncio.Event)
+            loop.call_soon_threadsafe(stop.set)
+            thread.join(timeout=10.0)
+            if failure:
+                raise failure[0]
+
+
+def _bind_address_for(peer_host: str) -> str:
+    """Loopback for a ground station on this machine, every interface for one elsewhere."""
+    return "127.0.0.1" if peer_host.startswith("127.") or peer_host == "localhost" else "0.0.0.0"
+
+
+def _with_more_starts(scenario: Scenario, count: int) -> Scenario:
+    """A scenario with start points for `count` vehicles (more than it lists): the extra ones
+    on a grid d_safe·2 apart from the field's corner, so tests can run 20 mocks on any field."""
+    spacing = max(2.0 * scenario.flight.safe_distance_m, 5.0)
+    per_row = max(1, int(scenario.field_size_m // spacing))
+    extra = [
+        ((k % per_row) * spacing + spacing / 2, (k // per_row) * spacing + spacing / 2)
+        for k in range(count - scenario.num_uavs)
+    ]
+    starts = np.vstack([scenario.uav_start_xy_m, np.asarray(extra, dtype=np.float64)])
+    headings = np.concatenate([scenario.uav_start_heading_rad, np.zeros(len(extra))])
+    return dataclasses.replace(scenario, uav_start_xy_m=starts, uav_start_heading_rad=headings)
