@@ -583,8 +583,12 @@ def test_wind_drifts_a_hovering_vehicle(benchmark: Scenario) -> None:
         before = gs.local()
         gs.poll(4.0)
         after = gs.local()
-        assert after.x - before.x == pytest.approx(4.0, abs=1.0)
-        assert after.y - before.y == pytest.approx(-2.0, abs=0.6)
+        # Drift over the time the two messages were stamped with, not the time we polled:
+        # on a loaded machine the socket may hand us a message a few ticks old.
+        elapsed_s = (after.time_boot_ms - before.time_boot_ms) / 1000.0
+        assert elapsed_s > 2.0
+        assert after.x - before.x == pytest.approx(1.0 * elapsed_s, abs=0.3)
+        assert after.y - before.y == pytest.approx(-0.5 * elapsed_s, abs=0.2)
         assert (after.vx, after.vy) == pytest.approx((1.0, -0.5), abs=0.05)
 
 
