@@ -67,6 +67,21 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--seed", type=int, default=0, help="env seed of the measured episode")
     plan.set_defaults(handler=lambda args: __import__("policies.planner_cli", fromlist=["cli_main"]).cli_main(args))
 
+    replay = verbs.add_parser("replay", help="inspect, plot, re-score, re-publish or export an MCAP flight log")
+    replay.add_argument("log", metavar="LOG", help="MCAP flight log written by `agrifleet fly`")
+    replay.add_argument("--json", action="store_true", help="print the summary as one JSON object (the keys of fly --json)")
+    replay.add_argument("--plot", metavar="FILE.png", help="write the trajectory map, collection, energy/battery and speed")
+    replay.add_argument("--rescore", metavar="SCENARIO.toml",
+                        help="re-score the logged trajectories with this scenario's radio, energy and sensor parameters")
+    replay.add_argument("--mqtt", metavar="URL", help="re-publish the telemetry on the live MQTT topic tree")
+    replay.add_argument("--mqtt-prefix", default="fleet", metavar="PREFIX", help="MQTT topic prefix (default fleet)")
+    replay.add_argument("--speed", type=float, default=1.0, metavar="X", help="re-publish at X times real time")
+    replay.add_argument("--export-csv", metavar="DIR", help="write one CSV per channel into DIR")
+    replay.add_argument("--export-tlog", metavar="FILE", help="write the raw MAVLink as a .tlog")
+    replay.add_argument("--salvage", action="store_true", help="write a well-formed copy of a torn log (with -o)")
+    replay.add_argument("-o", "--output", metavar="FIXED.mcap", help="where --salvage writes")
+    replay.set_defaults(handler=lambda args: __import__("fleet.replay", fromlist=["cli_main"]).cli_main(args))
+
     return parser
 
 
