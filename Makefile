@@ -15,7 +15,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/agrifleet plan scenarios/benchmark-10mb.toml --plot runs/demo-trajectories.png
+	$(VENV)/bin/agrifleet fly scenarios/benchmark-10mb.toml --speedup 5 --plot runs/demo-trajectories.png
 
 test: $(STAMP)
 	$(PY) -m pytest -q

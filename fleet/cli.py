@@ -42,6 +42,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     # --- verbs added by other modules below this line (keep one block per verb) ---
 
+    fly = verbs.add_parser("fly", help="fly a mission over MAVLink: in-process mocks (default) or real vehicles")
+    __import__("fleet.fly", fromlist=["add_fly_arguments"]).add_fly_arguments(fly)
+    fly.set_defaults(handler=lambda args: __import__("fleet.fly", fromlist=["cli_main"]).cli_main(args))
+
     mock = verbs.add_parser("mock", help="run K mock MAVLink autopilots (PX4 or ArduPilot) until Ctrl-C")
     mock.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file (start points, origin, energy)")
     mock.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4")
@@ -81,6 +85,30 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_argument("--salvage", action="store_true", help="write a well-formed copy of a torn log (with -o)")
     replay.add_argument("-o", "--output", metavar="FIXED.mcap", help="where --salvage writes")
     replay.set_defaults(handler=lambda args: __import__("fleet.replay", fromlist=["cli_main"]).cli_main(args))
+
+    train = verbs.add_parser("train", help="train MATRS or a baseline on a scenario")
+    train.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
+    train.add_argument("--algo", choices=["matrs", "masac", "fatcritic", "maddpg", "matd3"], default="matrs")
+    train.add_argument("--preset", choices=["paper", "cpu"], default="paper", help="paper = Table 3; cpu = small, for 2 cores")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--episodes", type=int, default=None, help="training episodes (default: the preset's)")
+    train.add_argument("--out", default=None, metavar="DIR", help="run folder (default runs/ALGO-SCENARIO-PRESET-sSEED)")
+    train.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR from its last.pt")
+    train.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    train.add_argument("--stop-after-solved", type=int, default=None, metavar="EPISODES",
+                       help="stop this many episodes after the first 100 %% deterministic evaluation")
+    train.add_argument("--threads", type=int, default=None, help="torch CPU threads (default min(cores, 4))")
+    train.set_defaults(handler=lambda args: __import__("policies.train", fromlist=["cli_main"]).cli_main(args))
+
+    evaluate = verbs.add_parser("eval", help="evaluate a policy deterministically (collection, completion steps, energy)")
+    evaluate.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
+    evaluate.add_argument("--policy", default="default", help="checkpoint path, shipped name, 'default' or 'planner'")
+    evaluate.add_argument("--episodes", type=int, default=1)
+    evaluate.add_argument("--seed", type=int, default=0)
+    evaluate.add_argument("--jitter", type=float, default=0.0, metavar="M", help="± start-position jitter in metres")
+    evaluate.add_argument("--json", action="store_true", help="print the result as JSON")
+    evaluate.add_argument("--plot", default=None, metavar="FILE", help="draw the trajectories (PNG)")
+    evaluate.set_defaults(handler=lambda args: __import__("policies.evaluate", fromlist=["cli_main"]).cli_main(args))
 
     return parser
 

@@ -1,0 +1,278 @@
+"""Checkpoints: save and load learners and actors with the scenario and config that made them.
+
+A checkpoint is a `torch.save`d dict of plain values and tensors (loaded with
+`weights_only=True`, so opening a file never runs code from it):
+- `format`, `version`; `algorithm`, `preset`, `seed`, `config` (the full TrainConfig as a dict);
+- `scenario`: name and TOML text; `shape`: num_agents K, num_sensors N, obs_dim;
+- `git_revision`; `progress` (episodes, env steps, wall seconds, eval figures);
+- `actor`: kind ('gaussian' | 'deterministic'), width, state_dict — all a flight needs;
+- `learner`: the full learner state for `--resume` (networks, targets, optimisers, α), or
+  absent in actor-only files such as the shipped ones. The replay buffer is never stored.
+
+`load_policy` resolves what a user types after `--policy`: a path, a shipped name, `default`
+(the shipped MATRS checkpoint of the scenario) or `planner`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import pickle
+import subprocess
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from policies.networks import DeterministicActors, GaussianActors
+from sim.scenario import Scenario
+
+FORMAT = "agrifleet-checkpoint"
+VERSION = 1
+PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
+DEFAULT_ALGORITHM = "matrs"
+
+
+class CheckpointError(Exception):
+    """A checkpoint that cannot be used: missing, corrupt, or made for another scenario shape."""
+
+
+def git_revision(cwd: Path | None = None) -> str:
+    """`git rev-parse HEAD` of the working tree, or 'unknown' outside git or before the first commit."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=cwd or Path(__file__).resolve().parent,
+            capture_output=True, text=True, timeout=5, check=False,
+        )
+    except (OSError, subprocess.TimeoutExpired):
+        return "unknown"
+    revision = out.stdout.strip()
+    return revision if out.returncode == 0 and revision else "unknown"
+
+
+def scenario_shape(scenario: Scenario) -> dict[str, int]:
+    return {"num_agents": scenario.num_uavs, "num_sensors": scenario.num_sensors, "obs_dim": scenario.obs_dim}
+
+
+def actor_kind(actors: nn.Module) -> str:
+    return "gaussian" if isinstance(actors, GaussianActors) else "deterministic"
+
+
+def save_checkpoint(
+    path: str | Path,
+    *,
+    algorithm: str,
+    config: dict[str, Any],
+    scenario: Scenario,
+    actors: nn.Module,
+    actor_width: int,
+    progress: dict[str, Any],
+    learner_state: dict[str, Any] | None = None,
+    revision: str | None = None,
+) -> Path:
+    """Write a checkpoint atomically (temp file, then rename, so a killed run never leaves half a file)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload: dict[str, Any] = {
+        "format": FORMAT,
+        "version": VERSION,
+        "algorithm": algorithm,
+        "preset": config.get("preset", "custom"),
+        "seed": config.get("seed"),
+        "config": config,
+        "scenario": {"name": scenario.name, "toml": scenario.source_text},
+        "shape": scenario_shape(scenario),
+        "git_revision": revision if revision is not None else git_revision(),
+        "progress": progress,
+        "actor": {"kind": actor_kind(actors), "width": actor_width, "state_dict": actors.state_dict()},
+    }
+    if learner_state is not None:
+        payload["learner"] = learner_state
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(payload, tmp)
+    tmp.replace(path)
+    return path
+
+
+def read_checkpoint(path: str | Path) -> dict[str, Any]:
+    """Load and check a checkpoint file; every failure is a `CheckpointError` naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no such checkpoint file")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as exc:
+        # what torch.load raises for truncated, foreign or unsafe files
+        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{path}: not an agrifleet checkpoint (no '{FORMAT}' header)")
+    if payload.get("version") != VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {payload.get('version')!r}, this agrifleet reads {VERSION}")
+    for key in ("algorithm", "config", "scenario", "shape", "actor"):
+        if key not in payload:
+            raise CheckpointError(f"{path}: checkpoint lacks '{key}'")
+    return payload
+
+
+def check_shape(payload: dict[str, Any], scenario: Scenario, where: str) -> None:
+    """Refuse a checkpoint made for another K or N, saying which shape it needs."""
+    got = payload["shape"]
+    want = scenario_shape(scenario)
+    if any(got.get(key) != want[key] for key in want):
+        raise CheckpointError(
+            f"{where}: checkpoint was trained for K={got.get('num_agents')} UAVs, N={got.get('num_sensors')} sensors "
+            f"(obs {got.get('obs_dim')}), but scenario '{scenario.name}' has K={want['num_agents']}, "
+            f"N={want['num_sensors']} (obs {want['obs_dim']}); train one for this scenario or pick a matching checkpoint"
+        )
+
+
+def build_actors(payload: dict[str, Any], where: str) -> nn.Module:
+    actor = payload["actor"]
+    shape = payload["shape"]
+    cls = GaussianActors if actor.get("kind") == "gaussian" else DeterministicActors
+    actors = cls(shape["num_agents"], shape["obs_dim"], int(actor["width"]))
+    try:
+        actors.load_state_dict(actor["state_dict"])
+    except (RuntimeError, KeyError, TypeError) as exc:
+        raise CheckpointError(f"{where}: actor weights do not fit the recorded shape ({exc})") from None
+    actors.eval()
+    return actors
+
+
+@dataclass
+class LearnedPolicy:
+    """A trained set of per-UAV actors as a flyable `policies.base.Policy`: actor k drives
+    UAV k on its own observation, deterministically (tanh μ); remaining data is not used."""
+
+    name: str
+    actors: nn.Module
+    algorithm: str
+    preset: str
+    scenario_name: str
+    source_path: Path | None = None
+    sha256: str | None = None
+
+    def reset(self) -> None:
+        """Actors are memoryless: nothing to forget."""
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, remaining_bits: torch.Tensor) -> torch.Tensor:
+        # Actors may live on a GPU (during training) while the caller's env is on the CPU.
+        device = self.actors.trunk.fc1.weight.device
+        return self.actors.deterministic(obs.to(device, torch.float32)).to(obs.device)
+
+    @torch.no_grad()
+    def act_agent(self, agent: int, obs: torch.Tensor, remaining_bits: torch.Tensor) -> torch.Tensor:
+        device = self.actors.trunk.fc1.weight.device
+        return self.actors.deterministic_agent(agent, obs.to(device, torch.float32)).to(obs.device)
+
+
+def file_sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def policy_from_file(path: str | Path, scenario: Scenario) -> LearnedPolicy:
+    path = Path(path)
+    payload = read_checkpoint(path)
+    check_shape(payload, scenario, str(path))
+    actors = build_actors(payload, str(path))
+    return LearnedPolicy(
+        name=f"{payload['algorithm']}:{payload['scenario'].get('name', '?')}",
+        actors=actors,
+        algorithm=str(payload["algorithm"]),
+        preset=str(payload.get("preset", "custom")),
+        scenario_name=str(payload["scenario"].get("name", "?")),
+        source_path=path,
+        sha256=file_sha256(path),
+    )
+
+
+def shipped_checkpoints() -> list[str]:
+    """Names of the checkpoints in policies/pretrained/ (file stems)."""
+    return sorted(p.stem for p in PRETRAINED_DIR.glob("*.pt"))
+
+
+def load_policy(spec: str, scenario: Scenario) -> Any:
+    """Resolve `--policy SPEC` for `scenario` into a `policies.base.Policy`.
+
+    SPEC is 'planner' (the classical reference), 'default' (the shipped MATRS checkpoint for
+    scenario.name), the name of a shipped checkpoint (e.g. 'matrs-benchmark-10mb') or a path.
+    Raises CheckpointError with what is available when nothing matches.
+    """
+    if spec == "planner":
+        from policies.planner import (
+            PlannerPolicy,  # lazily: the planner is its own module
+        )
+
+        return PlannerPolicy(scenario)
+    if spec == "default":
+        name = f"{DEFAULT_ALGORITHM}-{scenario.name}"
+        if not (PRETRAINED_DIR / f"{name}.pt").is_file():
+            shipped = ", ".join(shipped_checkpoints()) or "none"
+            raise CheckpointError(
+                f"no shipped {DEFAULT_ALGORITHM.upper()} checkpoint for scenario '{scenario.name}' "
+                f"(shipped: {shipped}); train one with `agrifleet train` or pass --policy PATH or --policy planner"
+            )
+        return policy_from_file(PRETRAINED_DIR / f"{name}.pt", scenario)
+    path = Path(spec)
+    if path.suffix != ".pt" and (PRETRAINED_DIR / f"{spec}.pt").is_file():
+        return policy_from_file(PRETRAINED_DIR / f"{spec}.pt", scenario)
+    if path.is_file():
+        return policy_from_file(path, scenario)
+    shipped = ", ".join(shipped_checkpoints()) or "none"
+    raise CheckpointError(f"--policy {spec!r}: no such file, and not 'planner', 'default' or a shipped name ({shipped})")
+
+
+def policy_identity(policy: Any) -> dict[str, Any]:
+    """What a flight log records about the policy: name, algorithm, preset, scenario, file and sha256."""
+    if isinstance(policy, LearnedPolicy):
+        return {
+            "name": policy.name,
+            "algorithm": policy.algorithm,
+            "preset": policy.preset,
+            "scenario": policy.scenario_name,
+            "file": str(policy.source_path) if policy.source_path else None,
+            "sha256": policy.sha256,
+        }
+    return {"name": getattr(policy, "name", type(policy).__name__), "algorithm": getattr(policy, "name", None),
+            "preset": None, "scenario": None, "file": None, "sha256": None}
+
+
+def export_actor(source: str | Path, destination: str | Path) -> Path:
+    """Copy a training checkpoint without its learner state (what `policies/pretrained/` ships)."""
+    payload = read_checkpoint(source)
+    payload.pop("learner", None)
+    destination = Path(destination)
+    destination.parent.mkdir(parents=True, exist_ok=True)
+    torch.save(payload, destination)
+    return destination
+
+
+def ship_run(run_dir: str | Path, name: str | None = None) -> Path:
+    """Export a run's best.pt into policies/pretrained/NAME.pt with a NAME.json sidecar taken
+    from the run's summary.json (scenario, algorithm, preset, seed, wall time, episodes,
+    completion steps). NAME defaults to ALGORITHM-SCENARIO."""
+    run = Path(run_dir)
+    summary = json.loads((run / "summary.json").read_text())
+    name = name or f"{summary['algorithm']}-{summary['scenario']}"
+    destination = export_actor(run / "best.pt", PRETRAINED_DIR / f"{name}.pt")
+    best, solved = summary.get("best") or {}, summary.get("first_solved") or {}
+    sidecar = {
+        "scenario": summary["scenario"],
+        "algorithm": summary["algorithm"],
+        "preset": summary["preset"],
+        "seed": summary["seed"],
+        "completion_steps": best.get("completion_steps") or None,
+        "collection_rate": best.get("collection_rate"),
+        "best_at_episode": best.get("episode"),
+        "best_at_wall_s": best.get("wall_s"),
+        "first_100_percent": solved or None,
+        "episodes_trained": summary["episodes"],
+        "wall_s_total": summary["wall_s"],
+        "sha256": file_sha256(destination),
+    }
+    destination.with_suffix(".json").write_text(json.dumps(sidecar, indent=2) + "\n")
+    return destination

@@ -1,0 +1,518 @@
+"""Training: `agrifleet train SCENARIO --algo {matrs,masac,fatcritic,maddpg,matd3}`.
+
+The loop is Algorithm 1 over E parallel copies of the env: act (sampled), step, store the
+joint transitions, update. Finished copies are reset by the env in place; their transition
+stores `info["final_obs"]` as o' so a truncated episode bootstraps from where it really
+ended, while `terminated` (completion or energy) stops the bootstrap.
+
+Every `eval_every_episodes` finished episodes the actors are evaluated deterministically
+from the scenario's fixed start (as a flight would fly them); `best.pt` keeps the best such
+evaluation (full collection first, then fewest steps) and `summary.json` records the first
+time it reached 100 % collection.
+
+Outputs in --out: metrics.csv (one row per finished training episode), eval.csv,
+learning_curve.png (Figure 4/5 style), last.pt (full learner state, for --resume), best.pt,
+summary.json. The replay buffer is not saved: a resumed run refills it from the restored
+policy before it updates again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Self
+
+import torch
+
+import sim
+from policies.buffer import ReplayBuffer
+from policies.checkpoint import (
+    CheckpointError,
+    LearnedPolicy,
+    read_checkpoint,
+    save_checkpoint,
+)
+from policies.ddpg import DDPG_ALGORITHMS, DDPGLearner
+from policies.evaluate import EvalResult, evaluate
+from policies.sac import SAC_CRITICS, SACLearner
+from sim.scenario import Scenario
+
+ALGORITHMS = (*SAC_CRITICS, *DDPG_ALGORITHMS)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every knob of a training run; the defaults are the paper's Table 3 (`--preset paper`)."""
+
+    algorithm: str = "matrs"
+    """matrs | masac | fatcritic | maddpg | matd3."""
+    preset: str = "paper"
+    """Name of the preset these values came from (recorded in checkpoints)."""
+    seed: int = 0
+    """Seeds torch (networks, sampling) and the env's start jitter."""
+    episodes: int = 2000
+    """M_episodes: training episodes (summed over the parallel copies)."""
+    num_envs: int = 1
+    """E: env copies stepped at once; every step adds E transitions."""
+    start_jitter_m: float = 0.0
+    """Uniform ± jitter of the UAV start positions per training episode (0 = the paper's fixed starts)."""
+    updates_per_step: float = 1.0
+    """Gradient updates per vector env step (E transitions); fractions accumulate."""
+    batch_size: int = 256
+    """Mini-batch size."""
+    buffer_size: int = 1_000_000
+    """Replay buffer capacity |𝒟|."""
+    warmup_steps: int = 0
+    """Env transitions with uniform random actions before the actors act (0 = act from the start)."""
+    learning_starts: int = 256
+    """Transitions in the buffer before the first update (Algorithm 1 line 13: |𝒟| > batch)."""
+    gamma: float = 0.99
+    """Discount factor γ."""
+    tau: float = 0.005
+    """Polyak rate τ for the target networks (Eq. 27)."""
+    actor_lr: float = 1e-4
+    """Actor learning rate."""
+    critic_lr: float = 1e-4
+    """Critic learning rate."""
+    alpha_lr: float = 1e-4
+    """Temperature learning rate (SAC only)."""
+    initial_alpha: float = 1.0
+    """Initial temperature α (SAC only)."""
+    policy_delay: int = 2
+    """Critic updates per actor/temperature/target update (Algorithm 1 line 18; MATD3's delay)."""
+    reward_scale: float = 1.0
+    """Multiplier on the team reward inside the TD target (1 = the paper's raw reward)."""
+    actor_width: int = 512
+    """Hidden width of every actor's two layers."""
+    critic_width: int = 512
+    """Hidden width of the MLP critic's two layers (MASAC, MADDPG, MATD3)."""
+    d_model: int = 512
+    """Transformer critic embedding width."""
+    heads: int = 4
+    """Transformer critic attention heads."""
+    layers: int = 2
+    """Transformer critic encoder layers."""
+    feedforward: int = 2048
+    """Transformer critic feed-forward width."""
+    head_width: int = 256
+    """Hidden width of the Transformer critic's output MLP (K·d_model → head_width → 1)."""
+    exploration_noise: float = 0.1
+    """σ of the Gaussian exploration noise of MADDPG / MATD3."""
+    target_noise: float = 0.2
+    """σ of MATD3's target policy smoothing noise."""
+    target_noise_clip: float = 0.5
+    """Clip of MATD3's target policy smoothing noise."""
+    eval_every_episodes: int = 20
+    """Deterministic evaluation period, in finished training episodes."""
+    stop_after_solved_episodes: int = -1
+    """Stop this many episodes after the first 100 % deterministic evaluation (−1 = never stop early)."""
+    log_every_updates: int = 500
+    """How often learner statistics are copied off the device for the progress bar."""
+    threads: int = 0
+    """torch intra-op threads on CPU (0 = min(cores, 4))."""
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    # Table 3 exactly: one env, one update per env step, batch 256, lr 1e-4, widths 512,
+    # d_model 512, 4 heads, 2 layers, buffer 10⁶, γ 0.99, τ 0.005, α₀ 1, 2000 episodes.
+    "paper": {},
+    # Sized for a 2-core laptop CPU, where arithmetic (not op overhead) bounds an update:
+    # - 8 env copies with 5 m start jitter: 8x the transitions per actor pass and varied starts;
+    # - one update per vector step (1 update per 8 transitions), batch 128;
+    # - widths 128 (actor), 256 (MLP critic), d_model 64 / ff 128 / head 128 (Transformer):
+    #   about 20x less arithmetic per update than Table 3's sizes;
+    # - lr 3e-4 (the SAC paper's), so fewer updates go further;
+    # - reward ×0.1 in the target, so the entropy term at α₀ = 1 is not lost beside Q-values
+    #   in the thousands (the team reward of one episode is ~4000);
+    # - 4000 random-action transitions to seed the buffer; 600 episodes at most;
+    # - one torch thread: layers this small gain little from a second thread, and on a
+    #   shared 2-core machine two spinning OpenMP threads per process cost several-fold.
+    "cpu": {
+        "num_envs": 8,
+        "start_jitter_m": 5.0,
+        "updates_per_step": 1.0,
+        "batch_size": 128,
+        "buffer_size": 200_000,
+        "warmup_steps": 4000,
+        "learning_starts": 4000,
+        "actor_lr": 3e-4,
+        "critic_lr": 3e-4,
+        "alpha_lr": 3e-4,
+        "reward_scale": 0.1,
+        "actor_width": 128,
+        "critic_width": 256,
+        "d_model": 64,
+        "feedforward": 128,
+        "head_width": 128,
+        "episodes": 600,
+        "eval_every_episodes": 16,
+        "threads": 1,
+    },
+}
+
+
+def make_config(preset: str, **overrides: Any) -> TrainConfig:
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; expected one of {', '.join(PRESETS)}")
+    values = {**PRESETS[preset], "preset": preset, **{k: v for k, v in overrides.items() if v is not None}}
+    config = TrainConfig(**values)
+    if config.algorithm not in ALGORITHMS:
+        raise ValueError(f"unknown algorithm {config.algorithm!r}; expected one of {', '.join(ALGORITHMS)}")
+    return config
+
+
+def config_from_dict(values: dict[str, Any]) -> TrainConfig:
+    known = {f.name for f in fields(TrainConfig)}
+    return TrainConfig(**{k: v for k, v in values.items() if k in known})
+
+
+def make_learner(config: TrainConfig, scenario: Scenario, device: torch.device) -> SACLearner | DDPGLearner:
+    cls = SACLearner if config.algorithm in SAC_CRITICS else DDPGLearner
+    return cls(config.algorithm, config, scenario.num_uavs, scenario.obs_dim, device)
+
+
+def resolve_device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name == "cuda" and not torch.cuda.is_available():
+        raise ValueError("--device cuda asked for, but torch sees no CUDA device")
+    return torch.device(name)
+
+
+METRICS_FIELDS = ["episode", "env_steps", "wall_s", "reward", "collection_rate", "completion_steps", "energy_kj", "safety_events"]
+EVAL_FIELDS = ["episode", "env_steps", "wall_s", "collection_rate", "completion_steps", "reward"]
+
+
+@dataclass
+class Progress:
+    """Counters that survive --resume."""
+
+    episodes: int = 0
+    env_steps: int = 0
+    wall_s: float = 0.0
+    best_key: list[float] = field(default_factory=lambda: [-1.0, -math.inf])
+    best: dict[str, Any] | None = None
+    first_solved: dict[str, Any] | None = None
+    last_eval: dict[str, Any] | None = None
+
+
+def eval_key(result: EvalResult) -> list[float]:
+    """Ordering of evaluations: higher collection first, then fewer completion steps."""
+    steps = result.completion_steps
+    return [round(result.collection_rate, 6), -float(steps) if steps is not None else -math.inf]
+
+
+def moving_average(values: list[float], window: int) -> list[float]:
+    out, total = [], 0.0
+    for i, v in enumerate(values):
+        total += v
+        if i >= window:
+            total -= values[i - window]
+        out.append(total / min(i + 1, window))
+    return out
+
+
+def save_learning_curve(metrics_path: Path, png_path: Path, title: str, window: int = 100) -> None:
+    """Figure 4/5 style: the 100-episode moving average over the faint raw curve, for reward and collection."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with metrics_path.open() as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return
+    episodes = [int(r["episode"]) for r in rows]
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, key, label in ((axes[0], "reward", "episode reward (team)"), (axes[1], "collection_rate", "collection rate")):
+        raw = [float(r[key]) for r in rows]
+        ax.plot(episodes, raw, color="tab:red", alpha=0.2, linewidth=0.8, label="raw")
+        ax.plot(episodes, moving_average(raw, window), color="tab:red", linewidth=2.0, label=f"{window}-episode moving average")
+        ax.set_xlabel("episode")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="lower right", fontsize=8)
+    fig.suptitle(title)
+    fig.tight_layout()
+    png_path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png_path, dpi=110)
+    plt.close(fig)
+
+
+class CsvLog:
+    """Append-only CSV with a header written once (so --resume continues the same file)."""
+
+    def __init__(self, path: Path, columns: list[str]) -> None:
+        self.path = path
+        self.columns = columns
+        fresh = not path.exists() or path.stat().st_size == 0
+        self.file = path.open("a", newline="")
+        self.writer = csv.DictWriter(self.file, fieldnames=columns)
+        if fresh:
+            self.writer.writeheader()
+
+    def write(self, row: dict[str, Any]) -> None:
+        self.writer.writerow(row)
+        self.file.flush()
+
+    def close(self) -> None:
+        self.file.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _truncate_csv(path: Path, episodes: int) -> None:
+    """On --resume, drop rows written after the checkpoint (a killed run may have got further)."""
+    if not path.exists():
+        return
+    with path.open() as f:
+        rows = list(csv.DictReader(f))
+        columns = rows[0].keys() if rows else None
+    if columns is None:
+        return
+    kept = [r for r in rows if int(r["episode"]) <= episodes]
+    with path.open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(columns))
+        writer.writeheader()
+        writer.writerows(kept)
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    progress: Progress
+    config: TrainConfig
+
+
+def train(
+    scenario: Scenario,
+    config: TrainConfig,
+    out_dir: str | Path,
+    device: str = "auto",
+    resume: bool = False,
+    show_progress: bool = True,
+) -> TrainResult:
+    """Train `config.algorithm` on `scenario`, writing everything into `out_dir`."""
+    dev = resolve_device(device)
+    threads_before = torch.get_num_threads()
+    if dev.type == "cpu":
+        torch.set_num_threads(config.threads or min(os.cpu_count() or 1, 4))
+    try:
+        return _train(scenario, config, Path(out_dir), dev, resume, show_progress)
+    finally:
+        torch.set_num_threads(threads_before)
+
+
+def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device, resume: bool, show_progress: bool) -> TrainResult:
+    from tqdm import tqdm
+
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(config.seed)
+
+    learner = make_learner(config, scenario, dev)
+    progress = Progress()
+    if resume:
+        payload = read_checkpoint(out / "last.pt")
+        if "learner" not in payload:
+            raise CheckpointError(f"{out / 'last.pt'}: holds no learner state to resume from")
+        learner.load_state_dict(payload["learner"])
+        progress = Progress(**payload["progress"]["counters"])
+        torch.set_rng_state(payload["learner"]["torch_rng"])
+        for name in ("metrics.csv", "eval.csv"):
+            _truncate_csv(out / name, progress.episodes)
+
+    env = sim.make_env(scenario, num_envs=config.num_envs, device=dev, start_jitter_m=config.start_jitter_m)
+    buffer = ReplayBuffer(config.buffer_size, scenario.num_uavs, scenario.obs_dim, device=dev)
+    policy = LearnedPolicy(f"{config.algorithm}:{scenario.name}", learner.actors, config.algorithm, config.preset, scenario.name)
+    config_dict = asdict(config)
+
+    def checkpoint(path: Path, with_learner: bool) -> None:
+        state = None
+        if with_learner:
+            state = {**learner.state_dict(), "torch_rng": torch.get_rng_state()}
+        save_checkpoint(
+            path, algorithm=config.algorithm, config=config_dict, scenario=scenario, actors=learner.actors,
+            actor_width=config.actor_width, learner_state=state,
+            progress={"counters": asdict(progress), "best": progress.best, "first_solved": progress.first_solved},
+        )
+
+    obs = env.reset(config.seed + progress.episodes)
+    returns = torch.zeros(config.num_envs, device=dev)
+    warmup_left = 0 if resume else config.warmup_steps
+    update_credit = 0.0
+    stats: dict[str, torch.Tensor] = {}
+    shown: dict[str, float] = {}
+    recent_rewards: list[float] = []
+    recent_collection: list[float] = []
+    start_wall = time.perf_counter() - progress.wall_s
+    steps_at_start, time_at_start = progress.env_steps, time.perf_counter()
+    next_eval = progress.episodes + config.eval_every_episodes
+    stop_at = config.episodes
+
+    bar = tqdm(total=config.episodes, initial=progress.episodes, disable=not show_progress, unit="ep",
+               mininterval=2.0, dynamic_ncols=True, file=sys.stderr)
+    with CsvLog(out / "metrics.csv", METRICS_FIELDS) as metrics, CsvLog(out / "eval.csv", EVAL_FIELDS) as evals:
+        while progress.episodes < stop_at:
+            if warmup_left > 0:
+                actions = torch.rand(config.num_envs, scenario.num_uavs, 2, device=dev) * 2.0 - 1.0
+                warmup_left -= config.num_envs
+            else:
+                actions = learner.explore(obs)
+            next_obs, reward, terminated, _truncated, info = env.step(actions)
+            done = info["done"]
+            # CRUCIAL: a finished copy's next_obs is already the fresh episode's; store the real o'.
+            real_next = torch.where(done[:, None, None], info["final_obs"], next_obs)
+            team_reward = reward.sum(-1)
+            buffer.add(obs, actions, team_reward, real_next, terminated)
+            obs = next_obs
+            returns += team_reward
+            progress.env_steps += config.num_envs
+
+            if len(buffer) >= max(config.learning_starts, config.batch_size):
+                update_credit += config.updates_per_step
+                while update_credit >= 1.0:
+                    update_credit -= 1.0
+                    stats = learner.update(buffer.sample(config.batch_size))
+                    if learner.updates % config.log_every_updates == 0:
+                        shown = {k: float(v) for k, v in stats.items()}
+
+            if bool(done.any()):
+                rows = done.nonzero().flatten().tolist()
+                wall = time.perf_counter() - start_wall
+                for row in rows:
+                    progress.episodes += 1
+                    completed = bool(info["completed"][row])
+                    episode_reward = float(returns[row])
+                    collection = float(info["collected_fraction"][row])
+                    metrics.write({
+                        "episode": progress.episodes,
+                        "env_steps": progress.env_steps,
+                        "wall_s": round(wall, 2),
+                        "reward": round(episode_reward, 3),
+                        "collection_rate": round(collection, 6),
+                        "completion_steps": int(info["episode_steps"][row]) if completed else "",
+                        "energy_kj": round(float(info["energy_j"][row].mean()) / 1000.0, 3),
+                        "safety_events": int(info["safety_events"][row].sum()),
+                    })
+                    recent_rewards = (recent_rewards + [episode_reward])[-100:]
+                    recent_collection = (recent_collection + [collection])[-100:]
+                returns[done] = 0.0
+                progress.wall_s = wall
+                rate = (progress.env_steps - steps_at_start) / max(time.perf_counter() - time_at_start, 1e-9)
+                bar.update(len(rows))
+                bar.set_postfix(
+                    coll=f"{recent_collection[-1]:.2f}",
+                    ma_reward=f"{sum(recent_rewards) / len(recent_rewards):.0f}",
+                    steps_s=f"{rate:.0f}",
+                    alpha=f"{shown.get('alpha', float('nan')):.3f}",
+                    eval=_eval_text(progress.last_eval),
+                )
+
+                if progress.episodes >= next_eval or progress.episodes >= stop_at:
+                    next_eval = progress.episodes + config.eval_every_episodes
+                    result = evaluate(scenario, policy, episodes=1, seed=config.seed)
+                    record = {
+                        "episode": progress.episodes,
+                        "env_steps": progress.env_steps,
+                        "wall_s": round(time.perf_counter() - start_wall, 2),
+                        "collection_rate": round(result.collection_rate, 6),
+                        "completion_steps": result.completion_steps if result.completion_steps is not None else "",
+                        "reward": round(float(result.to_json()["reward"]), 3),
+                    }
+                    evals.write(record)
+                    progress.last_eval = record
+                    key = eval_key(result)
+                    if key > progress.best_key:
+                        progress.best_key = key
+                        progress.best = record
+                        checkpoint(out / "best.pt", with_learner=False)
+                    if result.completion_steps is not None and progress.first_solved is None:
+                        progress.first_solved = record
+                        if config.stop_after_solved_episodes >= 0:
+                            stop_at = min(stop_at, progress.episodes + config.stop_after_solved_episodes)
+                    checkpoint(out / "last.pt", with_learner=True)
+                    save_learning_curve(out / "metrics.csv", out / "learning_curve.png",
+                                        f"{config.algorithm.upper()} on {scenario.name} ({config.preset} preset, seed {config.seed})")
+                    _write_summary(out, scenario, config, progress, dev)
+    bar.close()
+    progress.wall_s = time.perf_counter() - start_wall
+    checkpoint(out / "last.pt", with_learner=True)
+    save_learning_curve(out / "metrics.csv", out / "learning_curve.png",
+                        f"{config.algorithm.upper()} on {scenario.name} ({config.preset} preset, seed {config.seed})")
+    _write_summary(out, scenario, config, progress, dev)
+    return TrainResult(out, progress, config)
+
+
+def _eval_text(record: dict[str, Any] | None) -> str:
+    if record is None:
+        return "-"
+    steps = record["completion_steps"]
+    return f"{100 * record['collection_rate']:.0f}%" + (f"/{steps}" if steps != "" else "")
+
+
+def _write_summary(out: Path, scenario: Scenario, config: TrainConfig, progress: Progress, device: torch.device) -> None:
+    summary = {
+        "scenario": scenario.name,
+        "algorithm": config.algorithm,
+        "preset": config.preset,
+        "seed": config.seed,
+        "device": str(device),
+        "episodes": progress.episodes,
+        "env_steps": progress.env_steps,
+        "wall_s": round(progress.wall_s, 1),
+        "first_solved": progress.first_solved,
+        "best": progress.best,
+        "last_eval": progress.last_eval,
+        "config": asdict(config),
+    }
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+
+
+def cli_main(args: argparse.Namespace) -> int:
+    """`agrifleet train SCENARIO --algo A [--preset paper|cpu] [--seed S] [--episodes M] [--out DIR] [--resume DIR]`."""
+    try:
+        scenario = sim.load_scenario(args.scenario)
+        if args.resume:
+            out = Path(args.resume)
+            payload = read_checkpoint(out / "last.pt")
+            config = config_from_dict(payload["config"])
+            if payload["scenario"]["name"] != scenario.name:
+                raise CheckpointError(f"{out}: run was for scenario '{payload['scenario']['name']}', not '{scenario.name}'")
+            if args.episodes is not None:
+                config = replace(config, episodes=args.episodes)
+            resume = True
+        else:
+            overrides = {"algorithm": args.algo, "seed": args.seed, "episodes": args.episodes}
+            if args.stop_after_solved is not None:
+                overrides["stop_after_solved_episodes"] = args.stop_after_solved
+            if args.threads is not None:
+                overrides["threads"] = args.threads
+            config = make_config(args.preset, **overrides)
+            out = Path(args.out or f"runs/{config.algorithm}-{scenario.name}-{config.preset}-s{config.seed}")
+            resume = False
+        result = train(scenario, config, out, device=args.device, resume=resume)
+    except (sim.ScenarioError, CheckpointError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    p = result.progress
+    solved = p.first_solved
+    print(f"wrote {out}: {p.episodes} episodes, {p.env_steps} env steps, {p.wall_s:.0f} s")
+    if solved:
+        print(f"first 100 % (deterministic): episode {solved['episode']}, {solved['wall_s']:.0f} s, "
+              f"{solved['completion_steps']} steps; best {p.best['completion_steps'] if p.best else '-'} steps")
+    else:
+        best = p.best or {}
+        print(f"never reached 100 % deterministically; best collection {100 * float(best.get('collection_rate', 0)):.1f} %")
+    return 0
