@@ -97,7 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     train.add_argument("--stop-after-solved", type=int, default=None, metavar="EPISODES",
                        help="stop this many episodes after the first 100 %% deterministic evaluation")
-    train.add_argument("--threads", type=int, default=None, help="torch CPU threads (default min(cores, 4))")
+    train.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: the preset's; cpu 1, paper min(cores, 4))")
     train.set_defaults(handler=lambda args: __import__("policies.train", fromlist=["cli_main"]).cli_main(args))
 
     evaluate = verbs.add_parser("eval", help="evaluate a policy deterministically (collection, completion steps, energy)")

@@ -214,10 +214,14 @@ async def _fly(args: argparse.Namespace, scenario: Scenario, policy: Any, system
             mission = Mission(scenario, policy, fleet, clock, config, system_ids, log=log, mqtt=mqtt,
                               echo=_print_event)
             result = await _run_interruptible(mission)
+            report = fly_report(scenario, policy, result, log_path)
+            if log is not None:
+                # What --json prints, as the log's last summary: replay --json carries the same.
+                log.summary(report)
         except (DiscoveryError, PreflightError, MissionError, LinkError, CommandError, OSError) as exc:
             print(f"error: {exc}", file=sys.stderr)
             return EXIT_INCOMPLETE
-    _report(args, scenario, policy, result, log_path)
+    _report(args, scenario, policy, result, report, log_path)
     if result.interrupted:
         return EXIT_INTERRUPTED
     return EXIT_OK if result.summary.completion_steps is not None and not result.summary.lost_vehicles else EXIT_INCOMPLETE
@@ -282,10 +286,19 @@ def flown_tracks(result: MissionResult, num_uavs: int) -> list[np.ndarray]:
     return [np.asarray(t, dtype=np.float64).reshape(-1, 2) for t in tracks]
 
 
-def _report(args: argparse.Namespace, scenario: Scenario, policy: Any, result: MissionResult, log_path: Path | None) -> None:
+def fly_report(scenario: Scenario, policy: Any, result: MissionResult, log_path: Path | None) -> dict[str, Any]:
+    """The object `fly --json` prints: the mission summary, the same policy's figures in pure
+    simulation, the log's path and whether the operator interrupted."""
     from policies.evaluate import evaluate
 
     simulated = evaluate(scenario, policy, episodes=1).to_json()
+    return {**result.summary.to_json(), "simulation": simulated, "log": str(log_path) if log_path else None,
+            "interrupted": result.interrupted}
+
+
+def _report(args: argparse.Namespace, scenario: Scenario, policy: Any, result: MissionResult,
+            report: dict[str, Any], log_path: Path | None) -> None:
+    simulated = report["simulation"]
     summary = result.summary.to_json()
     if args.plot:
         from policies.plots import save_trajectory_plot
@@ -293,8 +306,7 @@ def _report(args: argparse.Namespace, scenario: Scenario, policy: Any, result: M
         save_trajectory_plot(scenario, flown_tracks(result, scenario.num_uavs), args.plot,
                              f"{scenario.name}: {getattr(policy, 'name', 'policy')} flown over MAVLink")
     if args.json:
-        print(json.dumps({**summary, "simulation": simulated, "log": str(log_path) if log_path else None,
-                          "interrupted": result.interrupted}, default=float))
+        print(json.dumps(report, default=float))
         return
     print(result.summary.format())
     print(sim_to_flight_gap(summary, simulated))

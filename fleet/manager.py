@@ -85,8 +85,9 @@ class MissionConfig:
     stall_after_s: float = 0.5
     landing: Literal["rtl", "land"] = "rtl"
     land_timeout_s: float = 240.0
-    telemetry_every_ticks: int = 2
-    """MQTT telemetry every n-th tick (5 Hz at δt = 0.1 s)."""
+    telemetry_every_ticks: int = 4
+    """MQTT telemetry every n-th tick: 2.5 Hz at δt = 0.1 s, above SPEC §6's 2 Hz; each
+    publish costs ~0.2 ms of CPU, the largest share of the loop after the policy."""
     progress_every_steps: int = 10
     geofence_margin_m: float = 2.0
     max_offboard_resumes: int = 3

@@ -16,16 +16,14 @@ from fleet.replay_read import read_log
 def test_replay_of_a_flown_mission_matches_what_fly_printed(benchmark_path: Path, tmp_path: Path,
                                                              capsys: pytest.CaptureFixture[str]) -> None:
     log_path = tmp_path / "flown.mcap"
-    status = main(["fly", str(benchmark_path), "--policy", "planner", "--speedup", "20", "--log", str(log_path), "--json"])
+    status = main(["fly", str(benchmark_path), "--policy", "planner", "--speedup", "8", "--log", str(log_path), "--json"])
     flown = json.loads(capsys.readouterr().out)
     assert status == 0 and flown["collection_rate"] == 1.0
 
     assert main(["replay", str(log_path), "--json"]) == 0
     replayed = json.loads(capsys.readouterr().out)
     for key, value in flown.items():
-        if key in replayed:
-            assert replayed[key] == value, key
-    assert set(flown) - set(replayed) <= {"simulation", "log", "interrupted"}
+        assert replayed[key] == value, key
 
     contents = read_log(log_path)
     assert contents.recovery.complete
