@@ -3,6 +3,8 @@ beside a plain per-copy Python loop over the same physics (`sim.env.transition` 
 arrays, one copy at a time) measured in the same run.
 
 Target (issue 2): ≥ 1,000,000 agent-steps/s at E = 4096 on 2 CPU cores, ≥ 100× the loop.
+The eager torch step is bound by memory passes over [E, K, N]; `make_env(..., compile=True)`
+fuses them (the last rows), at the price of ~30 s of compilation per shape.
 """
 
 from __future__ import annotations
@@ -55,9 +57,12 @@ def main() -> None:
     parser.add_argument("--scenario", default=str(ROOT / "scenarios" / "benchmark-10mb.toml"))
     parser.add_argument("--seconds", type=float, default=3.0, help="measuring time per row")
     parser.add_argument("--quick", action="store_true", help="0.5 s per row")
-    parser.add_argument("--compile", action="store_true", help="also measure torch.compile'd steps (~30 s compile per E)")
+    parser.add_argument("--no-compile", action="store_true", help="skip the torch.compile'd rows (~30 s compile each)")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's, one per core)")
     args = parser.parse_args()
     seconds = 0.5 if args.quick else args.seconds
+    if args.threads:
+        torch.set_num_threads(args.threads)
     scenario = sim.load_scenario(args.scenario)
     print(f"env throughput on {scenario.name} (K={scenario.num_uavs}, N={scenario.num_sensors}), "
           f"torch {torch.__version__}, {torch.get_num_threads()} threads")
@@ -67,7 +72,7 @@ def main() -> None:
     for num_envs in (1, 64, 1024, 4096):
         rate = batched_rate(scenario, num_envs, seconds)
         print(f"  {num_envs:>6} {rate:>15,.0f} {rate / baseline:>10.1f}x")
-    if args.compile:
+    if not args.no_compile:
         for num_envs in (1024, 4096):
             rate = batched_rate(scenario, num_envs, seconds, compile=True)
             print(f"  {num_envs:>6} {rate:>15,.0f} {rate / baseline:>10.1f}x  (torch.compile)")

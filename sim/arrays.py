@@ -33,3 +33,12 @@ def empty(shape: tuple[int, ...], like: Any) -> np.ndarray | torch.Tensor:
     if isinstance(like, torch.Tensor):
         return like.new_empty(shape)
     return np.empty(shape, dtype=np.result_type(like, np.float32))
+
+
+def sum_over_agents(x: Any) -> Any:
+    """Sum over axis -2 (the K agents) as K − 1 additions: K is small, and torch's reduction
+    over a short middle axis costs several times more than the additions."""
+    total = x[..., 0, :]
+    for k in range(1, x.shape[-2]):
+        total = total + x[..., k, :]
+    return total

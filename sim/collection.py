@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from sim.arrays import namespace
+from sim.arrays import namespace, sum_over_agents
 from sim.channel import link_usable_sq, shannon_rate_bps_sq
 from sim.scenario import Radio
 
@@ -41,11 +41,14 @@ def served_rates_bps(distance_sq_m2: Any, remaining_bits: Any, radio: Radio) -> 
     access each UAV's bandwidth is divided among the sensors it serves.
     """
     xp = namespace(distance_sq_m2)
-    serving = link_usable_sq(distance_sq_m2, radio)
-    serving &= remaining_bits[..., None, :] > 0.0
     rate = shannon_rate_bps_sq(distance_sq_m2, radio)
-    rate *= serving  # d² ≥ H² > 0, so the rate is finite everywhere and this zeroes exactly the unserved
+    # Masks as multiplications, not `where`: d² ≥ H² > 0 keeps every rate finite, and on
+    # torch CPU a multiply is several times cheaper than a select over [E, K, N].
+    usable = link_usable_sq(distance_sq_m2, radio) * 1.0
+    rate *= usable
+    rate *= (remaining_bits > 0.0)[..., None, :] * 1.0
     if radio.multiple_access == "shared":
+        serving = rate > 0.0
         rate = rate / xp.clip(serving.sum(-1)[..., None] * 1.0, 1.0, None)
     return rate
 
@@ -62,17 +65,23 @@ def collect(rate_bps: Any, remaining_bits: Any, step_s: float) -> tuple[Any, Any
     """
     xp = namespace(rate_bps)
     demand = rate_bps * step_s
-    asked = demand.sum(-2)
-    short = asked > remaining_bits
-    scale = xp.where(short, remaining_bits / xp.where(short, asked, 1.0), 1.0)
+    asked = sum_over_agents(demand)
+    # min(1, remaining / asked): 1 where the sensor has enough (or nobody asks), else the
+    # share of what is left; written without `where`, which is slow on torch CPU.
+    scale = xp.clip(remaining_bits / xp.clip(asked, 1e-30, None), None, 1.0)
     delta = demand * scale[..., None, :]
-    remaining = xp.where(asked >= remaining_bits, 0.0, remaining_bits - asked)
+    remaining = xp.clip(remaining_bits - asked, 0.0, None)
     return delta, remaining
+
+
+NO_SENSOR_LEFT_M2 = 1e30
+"""What `nearest_unserviced_sq` reports when no sensor is left: farther than any field."""
 
 
 def nearest_unserviced_sq(distance_sq_m2: Any, unserviced: Any) -> Any:
     """Squared distance from each UAV to its nearest sensor in `unserviced` ([..., N] bool),
-    from d²_kn [..., K, N]; [..., K], +inf where none is left. Squared (and 3-D: H² is a
-    constant offset), since the guidance reward only compares distances."""
+    from d²_kn [..., K, N]; [..., K], NO_SENSOR_LEFT_M2 where none is left. Squared (and
+    3-D: H² is a constant offset), since the guidance reward only compares distances."""
     xp = namespace(distance_sq_m2)
-    return xp.amin(xp.where(unserviced[..., None, :], distance_sq_m2, float("inf")), -1)
+    served_away = (~unserviced) * NO_SENSOR_LEFT_M2
+    return xp.amin(distance_sq_m2 + served_away[..., None, :], -1)

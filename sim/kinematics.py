@@ -40,7 +40,7 @@ def advance(
     y = xy_m[..., 1] + step * xp.sin(heading)
     left_field = (x < 0.0) | (x > field_size_m) | (y < 0.0) | (y > field_size_m)
     xy = xp.stack([xp.clip(x, 0.0, field_size_m), xp.clip(y, 0.0, field_size_m)], -1)
-    speed = xp.where(left_field, 0.0, speed)
+    speed = speed * ~left_field
     return xy, speed, heading, left_field
 
 

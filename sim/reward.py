@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from typing import Any
 
-from sim.arrays import namespace
 from sim.scenario import Reward
 
 
@@ -27,14 +26,13 @@ def reward_terms(
     weights: Reward,
 ) -> dict[str, Any]:
     """Each term separately, [..., K]; `completed_now` is [...] and broadcasts to all agents."""
-    xp = namespace(collected_bits)
+    # Masks as multiplications: cheaper than `where` on torch CPU, and exact for finite weights.
     zero = 0.0 * collected_bits
-    guide = xp.where(left_field, weights.guide_outside, xp.where(approached, weights.guide_approach, 0.0))
     return {
-        "safety": xp.where(safety_flag, weights.safety_penalty, zero),
-        "guide": guide + zero,
+        "safety": safety_flag * weights.safety_penalty + zero,
+        "guide": left_field * weights.guide_outside + (approached & ~left_field) * weights.guide_approach + zero,
         "collect": weights.collect_per_unit * collected_bits / unit_bits,
-        "completion": xp.where(completed_now[..., None], weights.completion_bonus, 0.0) + zero,
+        "completion": completed_now[..., None] * weights.completion_bonus + zero,
         "step": zero + weights.step_penalty,
     }
 
