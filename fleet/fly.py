@@ -19,6 +19,8 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from fleet import cli_args
+
 if TYPE_CHECKING:  # the verb's options are built on every `agrifleet` start: keep that light
     import numpy as np
 
@@ -40,17 +42,18 @@ def add_fly_arguments(fly: argparse.ArgumentParser) -> None:
                        help="MAVLink URLs: udpin://0.0.0.0:14550, udpout://h:p, tcp://h:p, serial:///dev/ttyUSB0:57600")
     fly.add_argument("--autopilot", choices=["auto", "px4", "ardupilot"], default=None,
                      help="mock personality (default px4) / dialect check with --connect (default auto)")
-    fly.add_argument("--backend", choices=["pymavlink", "mavsdk"], default="pymavlink")
+    fly.add_argument("--backend", choices=["pymavlink", "mavsdk"], default="pymavlink",
+                     help="MAVLink client library the mission flies through (default pymavlink)")
     fly.add_argument("--mqtt", metavar="URL", default=None, help="publish on MQTT, e.g. mqtt://127.0.0.1:1883")
-    fly.add_argument("--mqtt-prefix", metavar="PREFIX", default="fleet")
+    fly.add_argument("--mqtt-prefix", metavar="PREFIX", default="fleet", help="MQTT topic prefix (default fleet)")
     log = fly.add_mutually_exclusive_group()
-    log.add_argument("--log", metavar="FILE", default=None, help="MCAP flight log (default runs/fly-SCENARIO-TIME.mcap)")
+    log.add_argument("--log", type=cli_args.output_file, metavar="FILE", default=None, help="MCAP flight log (default runs/fly-SCENARIO-TIME.mcap)")
     log.add_argument("--no-log", action="store_true", help="write no flight log")
     fly.add_argument("--json", action="store_true", help="print the summary as one JSON object")
-    fly.add_argument("--speedup", type=float, default=1.0, metavar="X", help="mocks only: run mocks and loops X times faster")
-    fly.add_argument("--plot", metavar="FILE", default=None, help="write the flown trajectory map (PNG)")
+    fly.add_argument("--speedup", type=cli_args.speedup, default=1.0, metavar="X", help="mocks only: run mocks and loops X times faster")
+    fly.add_argument("--plot", type=cli_args.output_file, metavar="FILE", default=None, help="write the flown trajectory map (PNG)")
     fly.add_argument("--map", nargs="+", metavar="SYSID=uavK", default=None, help="match system ids to scenario UAVs")
-    fly.add_argument("--base-port", type=int, default=None, help="mocks: first UDP port (default: free ports)")
+    fly.add_argument("--base-port", type=cli_args.udp_port, default=None, help="mocks: first UDP port (default: free ports)")
     fly.add_argument("--landing", choices=["rtl", "land"], default="rtl", help="at the end: return to launch or land in place")
     fly.add_argument("--real", action="store_true", help="required with --connect: these are real aircraft")
     fly.add_argument("--yes", action="store_true", help="skip the typed confirmation of --real")
@@ -129,6 +132,7 @@ def _confirm_real(args: argparse.Namespace, scenario: Scenario) -> bool:
 
 def cli_main(args: argparse.Namespace) -> int:
     from fleet.link import LinkUrlError, parse_link_url
+    from fleet.telemetry_protocol import check_prefix, parse_mqtt_url
     from sim.scenario import ScenarioError, load_scenario
 
     try:
@@ -138,6 +142,10 @@ def cli_main(args: argparse.Namespace) -> int:
         return EXIT_USAGE
     try:
         system_ids = parse_system_map(args.map, scenario.num_uavs)
+        # Checked here, not when the publisher opens: by then mocks and the log are running.
+        if args.mqtt is not None:
+            parse_mqtt_url(args.mqtt)
+        check_prefix(args.mqtt_prefix)
         real = args.connect is not None
         if real:
             for url in args.connect:
@@ -146,9 +154,10 @@ def cli_main(args: argparse.Namespace) -> int:
                 raise UsageError("--connect flies real aircraft: add --real (and confirm, or --yes)")
             if args.speedup != 1.0:
                 raise UsageError("--speedup is for mocks only: a real link always runs at 1x")
-        if not args.speedup > 0.0:
-            raise UsageError(f"--speedup must be > 0, got {args.speedup}")
-    except (UsageError, LinkUrlError) as exc:
+        if not real and args.base_port is not None and args.base_port + scenario.num_uavs - 1 > 65535:
+            raise UsageError(f"--base-port {args.base_port}: {scenario.num_uavs} mocks need ports up to "
+                             f"{args.base_port + scenario.num_uavs - 1}, past 65535")
+    except (UsageError, LinkUrlError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
     if real and not _confirm_real(args, scenario):
@@ -168,7 +177,13 @@ def cli_main(args: argparse.Namespace) -> int:
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return EXIT_USAGE
-    return asyncio.run(_fly(args, scenario, policy, system_ids))
+    try:
+        return asyncio.run(_fly(args, scenario, policy, system_ids))
+    except asyncio.CancelledError:
+        # The second Ctrl-C cancels the mission task; the exit stack has closed links and log.
+        print("interrupted again: quit without waiting for the landing; check that every vehicle is down",
+              file=sys.stderr)
+        return EXIT_INTERRUPTED
 
 
 async def _fly(args: argparse.Namespace, scenario: Scenario, policy: Any, system_ids: dict[int, int] | None) -> int:

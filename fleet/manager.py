@@ -280,9 +280,7 @@ class Mission:
                 await self._fly()
             await self._land()
         finally:
-            command_task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await command_task
+            await _cancel(command_task)
             for slot in self.slots:
                 await _cancel(slot.hover)
                 await _cancel(slot.resume)
@@ -373,8 +371,7 @@ class Mission:
         try:
             await self._stop.wait()
         finally:
-            for task in (*tasks, monitor):
-                await _cancel(task)
+            await _cancel(*tasks, monitor)
 
     def _phase(self, slot: _Slot) -> float:
         return LOOP_PHASE_SPREAD * self.scenario.step_s * slot.k / max(len(self.slots), 1)
@@ -611,9 +608,22 @@ class Mission:
         return MissionResult(summary, r.ticks, r.snapshots, r.events, link, self._interrupted)
 
 
-async def _cancel(task: asyncio.Task[Any] | None) -> None:
-    if task is None or task.done():
-        return
-    task.cancel()
-    with contextlib.suppress(asyncio.CancelledError):
-        await task
+async def _cancel(*tasks: asyncio.Task[Any] | None) -> None:
+    """Cancel `tasks` and wait until every one has finished; a cancellation of the caller
+    itself (the operator's second Ctrl-C) arriving meanwhile is passed on afterwards, not
+    swallowed with the tasks' own."""
+    pending = [t for t in tasks if t is not None and not t.done()]
+    for task in pending:
+        task.cancel()
+    caller_cancelled = False
+    for task in pending:
+        while not task.done():
+            try:
+                await asyncio.wait({task})
+            except asyncio.CancelledError:
+                caller_cancelled = True  # finish the clean-up first, then pass it on
+    failures = [t.exception() for t in pending if not t.cancelled() and t.exception() is not None]
+    if caller_cancelled:
+        raise asyncio.CancelledError
+    if failures:
+        raise failures[0]

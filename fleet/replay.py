@@ -28,6 +28,10 @@ from fleet.summary import MissionSummary, summarize
 from sim.scenario import BITS_PER_MB, Scenario, ScenarioError, load_scenario
 
 
+REPUBLISH_CONNECT_TIMEOUT_S = 5.0
+"""How long `--mqtt` waits for the broker before giving up (a replay has no mission to go on with)."""
+
+
 def replay_summary(contents: LogContents) -> MissionSummary:
     """The mission summary of a log, as `fly` printed it at the end of the run."""
     return summarize(contents.scenario, contents.ticks, contents.snapshots, contents.events, contents.link_stats())
@@ -147,7 +151,24 @@ async def republish(contents: LogContents, url: str, prefix: str = "fleet", spee
         raise ValueError(f"--speed must be > 0, got {speed}")
     names = [vehicle_name(k) for k in range(contents.scenario.num_uavs)]
     sent = 0
-    async with MqttTelemetry(url, prefix, vehicles=names) as mqtt:
+    # Until the broker answers, hold the publisher's words (they speak of a live mission):
+    # with no broker a replay has nothing to do and says so itself.
+    held: list[str] = []
+    waiting = True
+
+    def say(message: str) -> None:
+        if waiting:
+            held.append(message)
+        else:
+            _say(message)
+
+    async with MqttTelemetry(url, prefix, logger=say, vehicles=names) as mqtt:
+        if not await mqtt.wait_connected(REPUBLISH_CONNECT_TIMEOUT_S):
+            reason = held[0].split(";")[0] if held else f"MQTT broker {url} did not answer"
+            raise ConnectionError(f"{reason}; nothing re-published (waited {REPUBLISH_CONNECT_TIMEOUT_S:g} s)")
+        waiting = False
+        for message in held:
+            _say(message)
         for name in names:
             mqtt.vehicle_status(name, "online")
         loop = asyncio.get_running_loop()
@@ -169,13 +190,14 @@ async def republish(contents: LogContents, url: str, prefix: str = "fleet", spee
                     if record.kind == "lost":
                         mqtt.vehicle_status(name, "lost")
             sent += 1
-        await mqtt.flush(timeout_s=5.0)
+        if not await mqtt.flush(timeout_s=5.0):
+            raise ConnectionError(f"MQTT broker {url} went away: the last records of the replay were not delivered")
     return sent
 
 
 def _header(contents: LogContents) -> str:
     run, policy = contents.run, contents.policy
-    policy_text = ", ".join(f"{k} {v}" for k, v in policy.items()) or "unknown"
+    policy_text = ", ".join(f"{k} {v}" for k, v in policy.items() if v is not None) or "unknown"
     command = " ".join(json.loads(run["command_line"])) if "command_line" in run else "unknown"
     return "\n".join([
         f"log {contents.path}: scenario {contents.scenario.name}, started {run.get('start_time_utc', 'unknown')}, "
@@ -194,7 +216,7 @@ def _say(message: str) -> None:
 def cli_main(args: argparse.Namespace) -> int:
     try:
         return _run(args)
-    except (LogReadError, ScenarioError, ValueError) as exc:
+    except (LogReadError, ScenarioError, ValueError, ConnectionError) as exc:
         _say(f"error: {exc}")
         return 1
     except BrokenPipeError:

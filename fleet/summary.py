@@ -269,6 +269,11 @@ def _opt(value: float | int | None, fmt: str) -> str:
     return "—" if value is None else format(value, fmt)
 
 
+def _by_reason(counts: Mapping[str, int]) -> str:
+    """` (separation 3, geofence 1)`: words for people, not a Python dict."""
+    return f" ({', '.join(f'{reason} {n}' for reason, n in counts.items())})" if counts else ""
+
+
 def format_summary(summary: Mapping[str, Any]) -> str:
     """Text for a summary as `MissionSummary.to_json` gives it (so replay can print a stored one)."""
     lines = [
@@ -279,7 +284,7 @@ def format_summary(summary: Mapping[str, Any]) -> str:
         f"  energy {', '.join(f'{e:.1f}' for e in summary['energy_kj'])} kJ "
         f"(total {sum(summary['energy_kj']):.1f} kJ); "
         f"shield interventions {summary['shield_interventions']['total']}"
-        + (f" {summary['shield_interventions']['by_reason']}" if summary['shield_interventions']['by_reason'] else ""),
+        + _by_reason(summary['shield_interventions']['by_reason']),
         "  tick lateness p50 {p50:.2f} ms, p99 {p99:.2f} ms, max {max:.2f} ms".format(**summary["tick_lateness_ms"]),
         f"  lost vehicles: {', '.join(f'UAV {k}' for k in summary['lost_vehicles']) or 'none'}",
         "vehicles:",

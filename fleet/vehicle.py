@@ -154,7 +154,7 @@ class MavlinkVehicle:
         frame: FieldFrame,
         clock: ScaledClock,
         command_timeout_s: float = 1.0,
-        command_retries: int = 3,
+        command_retries: int = 10,
     ) -> None:
         self.name = name
         self.system_id = system_id
@@ -164,6 +164,9 @@ class MavlinkVehicle:
         self.frame = frame
         self.clock = clock
         self.command_timeout_s = command_timeout_s
+        # Every command we send is idempotent (arm, takeoff, mode, stream rates), so retrying
+        # is safe; with 30 % loss each way a try succeeds only about half the time, and four
+        # tries would still fail one command in fifteen.
         self.command_retries = command_retries
         self.state = VehicleState(system_id)
         self._ack_listeners: list[tuple[Callable[[Any], bool], asyncio.Queue[Any]]] = []

@@ -17,9 +17,7 @@ from __future__ import annotations
 
 import hashlib
 import json
-import pickle
 import subprocess
-import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -100,13 +98,17 @@ def save_checkpoint(
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """Load and check a checkpoint file; every failure is a `CheckpointError` naming the file."""
     path = Path(path)
+    if path.is_dir():
+        raise CheckpointError(f"{path}: is a directory, not a checkpoint file (a run folder holds best.pt and last.pt)")
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as exc:
-        # what torch.load raises for truncated, foreign or unsafe files
-        raise CheckpointError(f"{path}: not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    except OSError as exc:
+        raise CheckpointError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    except Exception:  # noqa: BLE001 - torch.load raises anything from IndexError to UnpicklingError on junk
+        # torch's own message is many lines and advises weights_only=False, which would be unsafe.
+        raise CheckpointError(f"{path}: not a readable checkpoint (corrupt, truncated, or not written by agrifleet train)") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not an agrifleet checkpoint (no '{FORMAT}' header)")
     if payload.get("version") != VERSION:
@@ -220,8 +222,8 @@ def load_policy(spec: str, scenario: Scenario) -> Any:
     path = Path(spec)
     if path.suffix != ".pt" and (PRETRAINED_DIR / f"{spec}.pt").is_file():
         return policy_from_file(PRETRAINED_DIR / f"{spec}.pt", scenario)
-    if path.is_file():
-        return policy_from_file(path, scenario)
+    if path.is_file() or path.is_dir():
+        return policy_from_file(path, scenario)  # a directory gets read_checkpoint's own message
     shipped = ", ".join(shipped_checkpoints()) or "none"
     raise CheckpointError(f"--policy {spec!r}: no such file, and not 'planner', 'default' or a shipped name ({shipped})")
 

@@ -364,88 +364,98 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
     bar = tqdm(total=config.episodes, initial=progress.episodes, disable=not show_progress, unit="ep",
                mininterval=2.0, dynamic_ncols=True, file=sys.stderr)
     with CsvLog(out / "metrics.csv", METRICS_FIELDS) as metrics, CsvLog(out / "eval.csv", EVAL_FIELDS) as evals:
-        while progress.episodes < stop_at:
-            if warmup_left > 0:
-                actions = torch.rand(config.num_envs, scenario.num_uavs, 2, device=dev) * 2.0 - 1.0
-                warmup_left -= config.num_envs
-            else:
-                actions = learner.explore(obs)
-            next_obs, reward, terminated, _truncated, info = env.step(actions)
-            done = info["done"]
-            # CRUCIAL: a finished copy's next_obs is already the fresh episode's; store the real o'.
-            real_next = torch.where(done[:, None, None], info["final_obs"], next_obs)
-            team_reward = reward.sum(-1)
-            buffer.add(obs, actions, team_reward, real_next, terminated)
-            obs = next_obs
-            returns += team_reward
-            progress.env_steps += config.num_envs
+        try:
+            while progress.episodes < stop_at:
+                if warmup_left > 0:
+                    actions = torch.rand(config.num_envs, scenario.num_uavs, 2, device=dev) * 2.0 - 1.0
+                    warmup_left -= config.num_envs
+                else:
+                    actions = learner.explore(obs)
+                next_obs, reward, terminated, _truncated, info = env.step(actions)
+                done = info["done"]
+                # CRUCIAL: a finished copy's next_obs is already the fresh episode's; store the real o'.
+                real_next = torch.where(done[:, None, None], info["final_obs"], next_obs)
+                team_reward = reward.sum(-1)
+                buffer.add(obs, actions, team_reward, real_next, terminated)
+                obs = next_obs
+                returns += team_reward
+                progress.env_steps += config.num_envs
 
-            if len(buffer) >= max(config.learning_starts, config.batch_size):
-                update_credit += config.updates_per_step
-                while update_credit >= 1.0:
-                    update_credit -= 1.0
-                    stats = learner.update(buffer.sample(config.batch_size))
-                    if learner.updates % config.log_every_updates == 0:
-                        shown = {k: float(v) for k, v in stats.items()}
+                if len(buffer) >= max(config.learning_starts, config.batch_size):
+                    update_credit += config.updates_per_step
+                    while update_credit >= 1.0:
+                        update_credit -= 1.0
+                        stats = learner.update(buffer.sample(config.batch_size))
+                        if learner.updates % config.log_every_updates == 0:
+                            shown = {k: float(v) for k, v in stats.items()}
 
-            if bool(done.any()):
-                rows = done.nonzero().flatten().tolist()
-                wall = time.perf_counter() - start_wall
-                for row in rows:
-                    progress.episodes += 1
-                    completed = bool(info["completed"][row])
-                    episode_reward = float(returns[row])
-                    collection = float(info["collected_fraction"][row])
-                    metrics.write({
-                        "episode": progress.episodes,
-                        "env_steps": progress.env_steps,
-                        "wall_s": round(wall, 2),
-                        "reward": round(episode_reward, 3),
-                        "collection_rate": round(collection, 6),
-                        "completion_steps": int(info["episode_steps"][row]) if completed else "",
-                        "energy_kj": round(float(info["energy_j"][row].mean()) / 1000.0, 3),
-                        "safety_events": int(info["safety_events"][row].sum()),
-                    })
-                    recent_rewards = (recent_rewards + [episode_reward])[-100:]
-                    recent_collection = (recent_collection + [collection])[-100:]
-                returns[done] = 0.0
-                progress.wall_s = wall
-                rate = (progress.env_steps - steps_at_start) / max(time.perf_counter() - time_at_start, 1e-9)
-                bar.update(len(rows))
-                bar.set_postfix(
-                    coll=f"{recent_collection[-1]:.2f}",
-                    ma_reward=f"{sum(recent_rewards) / len(recent_rewards):.0f}",
-                    steps_s=f"{rate:.0f}",
-                    alpha=f"{shown.get('alpha', float('nan')):.3f}",
-                    eval=_eval_text(progress.last_eval),
-                )
+                if bool(done.any()):
+                    rows = done.nonzero().flatten().tolist()
+                    wall = time.perf_counter() - start_wall
+                    for row in rows:
+                        progress.episodes += 1
+                        completed = bool(info["completed"][row])
+                        episode_reward = float(returns[row])
+                        collection = float(info["collected_fraction"][row])
+                        metrics.write({
+                            "episode": progress.episodes,
+                            "env_steps": progress.env_steps,
+                            "wall_s": round(wall, 2),
+                            "reward": round(episode_reward, 3),
+                            "collection_rate": round(collection, 6),
+                            "completion_steps": int(info["episode_steps"][row]) if completed else "",
+                            "energy_kj": round(float(info["energy_j"][row].mean()) / 1000.0, 3),
+                            "safety_events": int(info["safety_events"][row].sum()),
+                        })
+                        recent_rewards = (recent_rewards + [episode_reward])[-100:]
+                        recent_collection = (recent_collection + [collection])[-100:]
+                    returns[done] = 0.0
+                    progress.wall_s = wall
+                    rate = (progress.env_steps - steps_at_start) / max(time.perf_counter() - time_at_start, 1e-9)
+                    bar.update(len(rows))
+                    bar.set_postfix(
+                        coll=f"{recent_collection[-1]:.2f}",
+                        ma_reward=f"{sum(recent_rewards) / len(recent_rewards):.0f}",
+                        steps_s=f"{rate:.0f}",
+                        alpha=f"{shown.get('alpha', float('nan')):.3f}",
+                        eval=_eval_text(progress.last_eval),
+                    )
 
-                if progress.episodes >= next_eval or progress.episodes >= stop_at:
-                    next_eval = progress.episodes + config.eval_every_episodes
-                    result = evaluate(scenario, policy, episodes=1, seed=config.seed)
-                    record = {
-                        "episode": progress.episodes,
-                        "env_steps": progress.env_steps,
-                        "wall_s": round(time.perf_counter() - start_wall, 2),
-                        "collection_rate": round(result.collection_rate, 6),
-                        "completion_steps": result.completion_steps if result.completion_steps is not None else "",
-                        "reward": round(float(result.to_json()["reward"]), 3),
-                    }
-                    evals.write(record)
-                    progress.last_eval = record
-                    key = eval_key(result)
-                    if key > progress.best_key:
-                        progress.best_key = key
-                        progress.best = record
-                        checkpoint(out / "best.pt", with_learner=False)
-                    if result.completion_steps is not None and progress.first_solved is None:
-                        progress.first_solved = record
-                        if config.stop_after_solved_episodes >= 0:
-                            stop_at = min(stop_at, progress.episodes + config.stop_after_solved_episodes)
-                    checkpoint(out / "last.pt", with_learner=True)
-                    save_learning_curve(out / "metrics.csv", out / "learning_curve.png",
-                                        f"{config.algorithm.upper()} on {scenario.name} ({config.preset} preset, seed {config.seed})")
-                    _write_summary(out, scenario, config, progress, dev)
+                    if progress.episodes >= next_eval or progress.episodes >= stop_at:
+                        next_eval = progress.episodes + config.eval_every_episodes
+                        result = evaluate(scenario, policy, episodes=1, seed=config.seed)
+                        record = {
+                            "episode": progress.episodes,
+                            "env_steps": progress.env_steps,
+                            "wall_s": round(time.perf_counter() - start_wall, 2),
+                            "collection_rate": round(result.collection_rate, 6),
+                            "completion_steps": result.completion_steps if result.completion_steps is not None else "",
+                            "reward": round(float(result.to_json()["reward"]), 3),
+                        }
+                        evals.write(record)
+                        progress.last_eval = record
+                        key = eval_key(result)
+                        if key > progress.best_key:
+                            progress.best_key = key
+                            progress.best = record
+                            checkpoint(out / "best.pt", with_learner=False)
+                        if result.completion_steps is not None and progress.first_solved is None:
+                            progress.first_solved = record
+                            if config.stop_after_solved_episodes >= 0:
+                                stop_at = min(stop_at, progress.episodes + config.stop_after_solved_episodes)
+                        checkpoint(out / "last.pt", with_learner=True)
+                        save_learning_curve(out / "metrics.csv", out / "learning_curve.png",
+                                            f"{config.algorithm.upper()} on {scenario.name} ({config.preset} preset, seed {config.seed})")
+                        _write_summary(out, scenario, config, progress, dev)
+        except KeyboardInterrupt:
+            # Keep what was learned: last.pt at the last finished episode, resumable as is.
+            bar.close()
+            progress.wall_s = time.perf_counter() - start_wall
+            checkpoint(out / "last.pt", with_learner=True)
+            _write_summary(out, scenario, config, progress, dev)
+            print(f"\ninterrupted at episode {progress.episodes}: saved {out / 'last.pt'}; "
+                  f"continue with: agrifleet train {scenario.path or scenario.name} --resume {out}", file=sys.stderr)
+            raise
     bar.close()
     progress.wall_s = time.perf_counter() - start_wall
     checkpoint(out / "last.pt", with_learner=True)
