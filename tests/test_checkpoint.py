@@ -87,11 +87,18 @@ def test_export_drops_learner_state_and_identity_names_the_file(benchmark: Scena
     assert len(identity["sha256"]) == 64 and identity["file"].endswith("small.pt")
 
 
-def test_shipped_default_collects_everything_on_the_benchmark(benchmark: Scenario) -> None:
+SHIPPED_SCENARIOS = sorted(
+    p.stem.removeprefix("matrs-") for p in (Path(__file__).resolve().parent.parent / "policies" / "pretrained").glob("matrs-*.pt")
+)
+
+
+@pytest.mark.parametrize("name", SHIPPED_SCENARIOS)
+def test_every_shipped_default_collects_everything_on_its_scenario(name: str) -> None:
     from policies.evaluate import evaluate
 
-    policy = load_policy("default", benchmark)
+    scenario = load_scenario(Path(__file__).resolve().parent.parent / "scenarios" / f"{name}.toml")
+    policy = load_policy("default", scenario)
     assert policy_identity(policy)["algorithm"] == "matrs"
-    result = evaluate(benchmark, policy)
+    result = evaluate(scenario, policy)
     assert result.collection_rate == pytest.approx(1.0)
-    assert result.completion_steps is not None and result.completion_steps < benchmark.max_steps
+    assert result.completion_steps is not None and result.completion_steps < scenario.max_steps
