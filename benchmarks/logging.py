@@ -7,7 +7,7 @@ telemetry mix), score the tick (`fleet.scoring`), build the observation (`sim.ob
 run an actor of the paper's size (MLP 50→512→512→4, torch, one thread), encode the
 setpoint, build the `VehicleTick`. The same loop runs three times over the same ticks:
 bare, with the MCAP log (every tick and every frame, as `fly` logs), and with the log plus
-MQTT (telemetry every 2nd tick, as the manager publishes, to the broker on 127.0.0.1:1883
+MQTT (telemetry every n-th tick, as the manager publishes (`MissionConfig.telemetry_every_ticks`), to the broker on 127.0.0.1:1883
 if one answers). Process CPU time (`time.process_time`) is compared, so other load on the
 machine does not count; the MQTT sender task runs in the same process and is included.
 
@@ -40,11 +40,14 @@ import torch  # noqa: E402
 from pymavlink.dialects.v20 import common as mavlink2  # noqa: E402
 
 from fleet.log import FlightLog, vehicle_name  # noqa: E402
+from fleet.manager import MissionConfig  # noqa: E402
 from fleet.records import SensorSnapshot, VehicleTick  # noqa: E402
 from fleet.replay_read import read_log  # noqa: E402
 from fleet.replay_synthetic import synthetic_mission  # noqa: E402
 from fleet.scoring import MissionLedger  # noqa: E402
 from fleet.telemetry import MqttTelemetry, tick_digest  # noqa: E402
+
+TELEMETRY_EVERY = MissionConfig().telemetry_every_ticks
 from sim.observation import observe  # noqa: E402
 from sim.scenario import Scenario, load_scenario, parse_scenario  # noqa: E402
 
@@ -159,7 +162,7 @@ class SyntheticLoop:
                 )
                 if log is not None:
                     log.tick(tick)
-                if mqtt is not None and step % 2 == 0:
+                if mqtt is not None and step % TELEMETRY_EVERY == 0:
                     mqtt.vehicle_telemetry(vehicle_name(k), tick_digest(tick))
             if log is not None:
                 log.sensors(SensorSnapshot(step, time_s, ledger.remaining()))
@@ -258,7 +261,7 @@ def main() -> int:
     url = _broker_url()
     mqtt_us = asyncio.run(mqtt_cost_us(url, scenario, 500 if args.quick else 3000)) if url else 0.0
     log_us = w["tick_us"] + (FRAMES_PER_TICK + 1) * w["frame_us"]
-    mqtt_tick_us = mqtt_us / 2.0  # the manager publishes every 2nd tick
+    mqtt_tick_us = mqtt_us / TELEMETRY_EVERY  # the manager publishes every n-th tick
     print(f"MQTT ({url or 'off: no broker on 127.0.0.1:1883'}): {mqtt_us:.0f} µs of CPU per telemetry message")
     print(f"fleet-loop CPU share (synthetic loop, {FRAMES_PER_TICK} rx + 1 tx frames per tick; A/B cross-check = least of "
           f"interleaved runs bare / with log / with log + MQTT, noise-dominated on a shared machine):")
