@@ -20,6 +20,8 @@ import torch
 from policies.buffer import Batch
 from policies.networks import (
     DeterministicActors,
+    bellman_loss,
+    gradient_step,
     make_critics,
     polyak_update,
     set_requires_grad,
@@ -72,25 +74,19 @@ class DDPGLearner:
             return reward + self.config.gamma * (1.0 - batch.terminated) * next_q
 
     def critic_loss(self, batch: Batch) -> torch.Tensor:
-        target = self.td_target(batch)
-        q = self.critic(batch.obs, batch.actions)
-        return (q - target).pow(2).mean(-1).sum()
+        return bellman_loss(self.critic, batch.obs, batch.actions, self.td_target(batch))
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         self.updates += 1
         critic_loss = self.critic_loss(batch)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_optimizer.step()
+        gradient_step(self.critic_optimizer, critic_loss)
         stats = {"critic_loss": critic_loss.detach()}
 
         if self.updates % self.policy_delay == 0:
             set_requires_grad(self.critic, False)
             # TD3 and DDPG both follow the first critic's gradient for the actor.
             actor_loss = -self.critic(batch.obs, self.actors(batch.obs))[0].mean()
-            self.actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            self.actor_optimizer.step()
+            gradient_step(self.actor_optimizer, actor_loss)
             set_requires_grad(self.critic, True)
             polyak_update(self.target_actors, self.actors, self.config.tau)
             polyak_update(self.target_critic, self.critic, self.config.tau)

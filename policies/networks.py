@@ -331,6 +331,18 @@ def set_requires_grad(module: nn.Module, flag: bool) -> None:
         p.requires_grad_(flag)
 
 
+def bellman_loss(critic: nn.Module, obs: torch.Tensor, actions: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Σ_j mean (Q_ωj(o, a) − y)² over the critic's members (Eq. 25–26)."""
+    return (critic(obs, actions) - target).pow(2).mean(-1).sum()
+
+
+def gradient_step(optimizer: torch.optim.Optimizer, loss: torch.Tensor) -> None:
+    """One optimiser step on `loss`."""
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    optimizer.step()
+
+
 def polyak_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """ω' ← τ ω + (1 − τ) ω' (Eq. 27), in place, without autograd."""
     with torch.no_grad():

@@ -29,6 +29,8 @@ from policies.networks import (
     ACTION_DIM,
     CriticSizes,
     GaussianActors,
+    bellman_loss,
+    gradient_step,
     make_critics,
     polyak_update,
     set_requires_grad,
@@ -94,17 +96,13 @@ class SACLearner:
 
     def critic_loss(self, batch: Batch) -> torch.Tensor:
         """Σ_j mean (Q_ωj(o, a) − y)² (Eq. 25–26)."""
-        target = self.td_target(batch)
-        q = self.critic(batch.obs, batch.actions)
-        return (q - target).pow(2).mean(-1).sum()
+        return bellman_loss(self.critic, batch.obs, batch.actions, self.td_target(batch))
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One critic step, and on every `policy_delay`-th call the actor, α and target steps."""
         self.updates += 1
         critic_loss = self.critic_loss(batch)
-        self.critic_optimizer.zero_grad(set_to_none=True)
-        critic_loss.backward()
-        self.critic_optimizer.step()
+        gradient_step(self.critic_optimizer, critic_loss)
         stats = {"critic_loss": critic_loss.detach()}
 
         if self.updates % self.config.policy_delay == 0:
@@ -113,15 +111,11 @@ class SACLearner:
             actions, log_prob = self.actors.sample(batch.obs)
             q = self.critic(batch.obs, actions).min(0).values
             actor_loss = (self.alpha * log_prob.sum(-1) - q).mean()
-            self.actor_optimizer.zero_grad(set_to_none=True)
-            actor_loss.backward()
-            self.actor_optimizer.step()
+            gradient_step(self.actor_optimizer, actor_loss)
             set_requires_grad(self.critic, True)
 
             alpha_loss = -(self.log_alpha.exp() * (log_prob.detach() + self.target_entropy)).mean()
-            self.alpha_optimizer.zero_grad(set_to_none=True)
-            alpha_loss.backward()
-            self.alpha_optimizer.step()
+            gradient_step(self.alpha_optimizer, alpha_loss)
 
             polyak_update(self.target_critic, self.critic, self.config.tau)
             stats.update(actor_loss=actor_loss.detach(), alpha=self.alpha, entropy=-log_prob.detach().mean())
