@@ -59,26 +59,24 @@ def output_dir(text: str) -> str:
     return text
 
 
-def positive_int(text: str) -> int:
-    """An integer ≥ 1 (episodes, threads)."""
+def _int_at_least(text: str, lowest: int) -> int:
     try:
         value = int(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be ≥ 1, got {value}")
+    if value < lowest:
+        raise argparse.ArgumentTypeError(f"must be ≥ {lowest}, got {value}")
     return value
+
+
+def positive_int(text: str) -> int:
+    """An integer ≥ 1 (episodes, threads)."""
+    return _int_at_least(text, 1)
 
 
 def non_negative_int(text: str) -> int:
     """An integer ≥ 0."""
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"must be ≥ 0, got {value}")
-    return value
+    return _int_at_least(text, 0)
 
 
 def speedup(text: str) -> float:
