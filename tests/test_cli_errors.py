@@ -152,6 +152,9 @@ def test_replay_mqtt_without_broker_is_a_failure_not_a_success(short_log: Path) 
     (["fly", BENCHMARK, "--base-port", "65534"], ["--base-port", "65536"]),
     (["mock", BENCHMARK, "--vehicles", "0"], ["--vehicles"]),
     (["mock", BENCHMARK, "--wind", "abc"], ["--wind", "abc"]),
+    (["mock", BENCHMARK, "--latency-ms", "-5"], ["--latency-ms", ">= 0 ms", "-5"]),
+    (["mock", BENCHMARK, "--cut-at", "10", "--restore-at", "5"], ["--restore-at", "after --cut-at"]),
+    (["mock", BENCHMARK, "--vehicle-fault", "1:drain=-1"], ["--vehicle-fault 1:drain", "> 0"]),
     (["train", BENCHMARK, "--episodes", "0"], ["--episodes"]),
     (["train", BENCHMARK, "--threads", "0"], ["--threads"]),
 ])

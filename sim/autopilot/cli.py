@@ -13,7 +13,7 @@ import sys
 from typing import Any, TextIO
 
 from sim.autopilot.clock import ScaledClock
-from sim.autopilot.faults import Faults
+from sim.autopilot.faults import FaultError, Faults
 from sim.autopilot.server import MockFleet
 from sim.scenario import ScenarioError, load_scenario
 
@@ -60,8 +60,16 @@ def faults_from_options(
             wind_ne_mps=(wind_ne[0], wind_ne[1]),
             battery_drain_factor=drain,
         )
-    except ValueError as exc:
-        raise OptionError(f"{option_prefix}fault options: {exc}") from None
+    except FaultError as exc:
+        # Say it in the terms the user typed: option names and units, not Faults' fields.
+        option, rule, given = {
+            "latency_s": ("latency-ms", "must be finite and >= 0 ms", latency_ms),
+            "link_cut_s": ("restore-at", "must come after --cut-at", restore_at),
+            "gps_loss_s": ("gps-loss-at", "must be a finite time in seconds", gps_loss_at),
+            "wind_ne_mps": ("wind", "must be two finite numbers N,E in m/s", wind),
+            "battery_drain_factor": ("drain", "must be a finite factor > 0", drain),
+        }.get(exc.field, ("fault options", str(exc), ""))
+        raise OptionError(f"{option_prefix}{option}: {rule}, got {given!r}") from None
 
 
 _VEHICLE_FAULT_KEYS = {

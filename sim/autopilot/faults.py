@@ -6,6 +6,14 @@ import math
 from dataclasses import dataclass
 
 
+class FaultError(ValueError):
+    """A fault setting out of range; `field` names the `Faults` field."""
+
+    def __init__(self, field: str, problem: str) -> None:
+        super().__init__(f"Faults.{field} {problem}")
+        self.field = field
+
+
 @dataclass(frozen=True)
 class Faults:
     """What goes wrong with one vehicle; times are `ScaledClock` seconds (clock.now() values).
@@ -28,19 +36,19 @@ class Faults:
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.packet_loss <= 1.0:
-            raise ValueError(f"Faults.packet_loss must be in [0, 1], got {self.packet_loss!r}")
+            raise FaultError("packet_loss", f"must be in [0, 1], got {self.packet_loss!r}")
         if not (math.isfinite(self.latency_s) and self.latency_s >= 0.0):
-            raise ValueError(f"Faults.latency_s must be finite and >= 0, got {self.latency_s!r}")
+            raise FaultError("latency_s", f"must be finite and >= 0, got {self.latency_s!r}")
         if self.link_cut_s is not None:
             start, end = self.link_cut_s
             if not math.isfinite(start) or (end is not None and not end > start):
-                raise ValueError(f"Faults.link_cut_s must be (t, t2 > t) or (t, None), got {self.link_cut_s!r}")
+                raise FaultError("link_cut_s", f"must be (t, t2 > t) or (t, None), got {self.link_cut_s!r}")
         if self.gps_loss_s is not None and not math.isfinite(self.gps_loss_s):
-            raise ValueError(f"Faults.gps_loss_s must be finite, got {self.gps_loss_s!r}")
+            raise FaultError("gps_loss_s", f"must be finite, got {self.gps_loss_s!r}")
         if len(self.wind_ne_mps) != 2 or not all(math.isfinite(w) for w in self.wind_ne_mps):
-            raise ValueError(f"Faults.wind_ne_mps must be two finite numbers (north, east), got {self.wind_ne_mps!r}")
+            raise FaultError("wind_ne_mps", f"must be two finite numbers (north, east), got {self.wind_ne_mps!r}")
         if not (math.isfinite(self.battery_drain_factor) and self.battery_drain_factor > 0.0):
-            raise ValueError(f"Faults.battery_drain_factor must be > 0, got {self.battery_drain_factor!r}")
+            raise FaultError("battery_drain_factor", f"must be > 0, got {self.battery_drain_factor!r}")
 
     def link_cut_at(self, t: float) -> bool:
         if self.link_cut_s is None:
