@@ -57,7 +57,11 @@ def save_mission_plot(scenario: Scenario, ticks: list[VehicleTick], snapshots: l
     ax_data.set_title("collection over time")
     ax_energy.set_ylabel("energy E_k (kJ)")
     battery.set_ylabel("battery (%, dotted)")
-    ax_energy.legend(loc="upper left", fontsize=8)
+    if ticks:
+        ax_energy.legend(loc="upper left", fontsize=8)
+    else:
+        ax_map.text(0.5, 0.5, "no policy ticks in this log:\nthe mission stopped before its loop started",
+                    transform=ax_map.transAxes, ha="center", va="center", fontsize=11, color="tab:red")
     ax_speed.set_ylabel("speed (m/s)")
     ax_speed.set_xlabel("mission time since the first tick (s)")
     for ax in (ax_data, ax_energy, ax_speed):

@@ -41,6 +41,7 @@ def draw_field(ax: Axes, scenario: Scenario) -> None:
 
 def draw_tracks(ax: Axes, tracks_xy_m: Sequence[np.ndarray], labels: Sequence[str] | None = None) -> None:
     """One polyline per UAV ([T, 2] each), a triangle at its start and a cross at its end."""
+    drawn = False
     for k, track in enumerate(tracks_xy_m):
         track = np.asarray(track)
         if len(track) == 0:
@@ -50,7 +51,9 @@ def draw_tracks(ax: Axes, tracks_xy_m: Sequence[np.ndarray], labels: Sequence[st
         ax.plot(track[:, 0], track[:, 1], "-", color=colour, linewidth=1.4, label=label)
         ax.plot(track[0, 0], track[0, 1], "^", color=colour, markersize=9)
         ax.plot(track[-1, 0], track[-1, 1], "x", color=colour, markersize=9, markeredgewidth=2)
-    ax.legend(loc="upper right", fontsize=8)
+        drawn = True
+    if drawn:
+        ax.legend(loc="upper right", fontsize=8)
 
 
 def save_trajectory_plot(scenario: Scenario, tracks_xy_m: Sequence[np.ndarray], path: str | Path, title: str) -> Path:
