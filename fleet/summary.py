@@ -295,11 +295,11 @@ def format_summary(summary: Mapping[str, Any]) -> str:
         link_text = ", ".join(f"{key} {value}" for key, value in link.items()) if link else "no link statistics"
         lines += [
             f"  UAV {v['index']} (sysid {_opt(v['system_id'], 'd')}){' LOST' if v['lost'] else ''}: "
-            f"{_mb(v['data_collected_bits'])}, {v['energy_kj']:.1f} kJ, {v['ticks']} ticks over {v['flight_time_s']:.1f} s, "
+            f"{_mb(v['data_collected_bits'])}, {v['energy_kj']:.1f} kJ, {v['ticks']} policy ticks over {v['flight_time_s']:.1f} s, "
             f"path {v['path_length_m']:.0f} m, speed mean {v['mean_speed_mps']:.2f} / max {v['max_speed_mps']:.2f} m/s",
             f"    setpoints {v['setpoint_rate_hz']:.1f} Hz, tracking error mean {v['tracking_error_mean_mps']:.2f} / "
             f"max {v['tracking_error_max_mps']:.2f} m/s, shield {v['shield_interventions']}",
-            f"    modes: {modes}",
+            f"    modes during the policy loop: {modes} (take-off and landing: see events)",
             f"    link: {link_text}",
         ]
     lines.append("sensors:")
