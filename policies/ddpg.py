@@ -21,6 +21,7 @@ from policies.buffer import Batch
 from policies.networks import (
     DeterministicActors,
     bellman_loss,
+    bootstrapped_target,
     gradient_step,
     make_critics,
     polyak_update,
@@ -70,8 +71,7 @@ class DDPGLearner:
                 )
                 next_actions = (next_actions + noise).clamp(-1.0, 1.0)
             next_q = self.target_critic(batch.next_obs, next_actions).min(0).values
-            reward = self.config.reward_scale * batch.reward
-            return reward + self.config.gamma * (1.0 - batch.terminated) * next_q
+            return bootstrapped_target(batch.reward, batch.terminated, next_q, self.config.gamma, self.config.reward_scale)
 
     def critic_loss(self, batch: Batch) -> torch.Tensor:
         return bellman_loss(self.critic, batch.obs, batch.actions, self.td_target(batch))

@@ -331,6 +331,12 @@ def set_requires_grad(module: nn.Module, flag: bool) -> None:
         p.requires_grad_(flag)
 
 
+def bootstrapped_target(reward: torch.Tensor, terminated: torch.Tensor, next_value: torch.Tensor,
+                        gamma: float, reward_scale: float) -> torch.Tensor:
+    """y = s·r + γ (1 − f) V(o') (Eq. 24): terminated transitions do not bootstrap, truncated ones do."""
+    return reward_scale * reward + gamma * (1.0 - terminated) * next_value
+
+
 def bellman_loss(critic: nn.Module, obs: torch.Tensor, actions: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Σ_j mean (Q_ωj(o, a) − y)² over the critic's members (Eq. 25–26)."""
     return (critic(obs, actions) - target).pow(2).mean(-1).sum()

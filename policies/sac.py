@@ -30,6 +30,7 @@ from policies.networks import (
     CriticSizes,
     GaussianActors,
     bellman_loss,
+    bootstrapped_target,
     gradient_step,
     make_critics,
     polyak_update,
@@ -91,8 +92,7 @@ class SACLearner:
             next_actions, next_log_prob = self.actors.sample(batch.next_obs)
             next_q = self.target_critic(batch.next_obs, next_actions).min(0).values
             soft_value = next_q - self.alpha * next_log_prob.sum(-1)
-            reward = self.config.reward_scale * batch.reward
-            return reward + self.config.gamma * (1.0 - batch.terminated) * soft_value
+            return bootstrapped_target(batch.reward, batch.terminated, soft_value, self.config.gamma, self.config.reward_scale)
 
     def critic_loss(self, batch: Batch) -> torch.Tensor:
         """Σ_j mean (Q_ωj(o, a) − y)² (Eq. 25–26)."""
