@@ -94,6 +94,23 @@ class RunSpec:
 
 
 @dataclass(frozen=True)
+class RunFolder:
+    """A run as the results tables see it: a sweep's run or a plain `agrifleet train` folder."""
+
+    run_dir: Path
+    run_id: str
+    variant: str
+    scenario: str
+    """The scenario's name."""
+    config: TrainConfig
+
+
+def variant_name(algorithm: str, preset: str, axes: dict[str, Any]) -> str:
+    """A run's variant, a line in the tables and the figure: 'matrs cpu demo_episodes=16'."""
+    return " ".join([algorithm, preset, *(f"{k}={v}" for k, v in axes.items())])
+
+
+@dataclass(frozen=True)
 class Sweep:
     path: Path
     out: Path
@@ -211,7 +228,7 @@ def load_sweep(path: str | Path, out: str | Path | None = None) -> Sweep:
         named = "".join(f"-{key}{value}" for key, value in axes.items())
         runs.append(RunSpec(
             run_id=f"{algorithm}-{scenario.name}-{preset}{named}-s{seed}",
-            variant=" ".join([algorithm, preset, *(f"{k}={v}" for k, v in axes.items())]),
+            variant=variant_name(algorithm, preset, axes),
             scenario=scenario,
             config=config,
         ))
@@ -374,9 +391,9 @@ RUNS_FIELDS = ["run_id", "variant", "algorithm", "scenario", "preset", "seed", "
                "wall_s", "solved_episode", "solved_wall_s", "solved_steps", "best_collection_rate", "best_steps", "device"]
 
 
-def _row(run: RunSpec, summary: dict[str, Any] | None) -> dict[str, Any]:
+def _row(run: RunFolder, summary: dict[str, Any] | None) -> dict[str, Any]:
     row: dict[str, Any] = {"run_id": run.run_id, "variant": run.variant, "algorithm": run.config.algorithm,
-                           "scenario": run.scenario.name, "preset": run.config.preset, "seed": run.config.seed}
+                           "scenario": run.scenario, "preset": run.config.preset, "seed": run.config.seed}
     if summary is None:
         return row | {"finished": False}
     solved = summary.get("first_solved") or {}
@@ -399,7 +416,8 @@ def _numbers(rows: list[dict[str, Any]], key: str) -> list[float]:
     return [float(r[key]) for r in rows if r.get(key) not in (None, "")]
 
 
-def write_markdown(rows: list[dict[str, Any]], path: Path) -> None:
+def markdown_table(rows: list[dict[str, Any]]) -> str:
+    """runs.md: per variant × scenario, seeds finished and at 100 %, the way to 100 % and the best steps."""
     lines = [
         "| variant | scenario | seeds finished | seeds at 100 % | episodes to 100 % | wall s to 100 % | best steps |",
         "| --- | --- | --- | --- | --- | --- | --- |",
@@ -416,7 +434,11 @@ def write_markdown(rows: list[dict[str, Any]], path: Path) -> None:
     lines.append("")
     lines.append("Mean ± standard deviation over the seeds that reached it; best steps: fewest completion steps "
                  "of any deterministic evaluation.")
-    path.write_text("\n".join(lines) + "\n")
+    return "\n".join(lines) + "\n"
+
+
+def write_markdown(rows: list[dict[str, Any]], path: Path) -> None:
+    path.write_text(markdown_table(rows))
 
 
 def _curve(metrics_csv: Path, window: int = 100) -> list[float]:
@@ -430,20 +452,20 @@ def _curve(metrics_csv: Path, window: int = 100) -> list[float]:
     return moving_average(values, window)
 
 
-def write_learning_curves(sweep: Sweep, path: Path) -> None:
+def write_learning_curves(runs: list[RunFolder], path: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    scenarios = list(dict.fromkeys(run.scenario.name for run in sweep.runs))
+    scenarios = list(dict.fromkeys(run.scenario for run in runs)) or ["no runs"]
     fig, axes = plt.subplots(1, len(scenarios), figsize=(5.5 * len(scenarios), 4), squeeze=False)
     for ax, scenario in zip(axes[0], scenarios, strict=True):
         curves: dict[str, list[list[float]]] = {}
-        for run in sweep.runs:
-            if run.scenario.name == scenario:
-                curve = _curve(sweep.out / "runs" / run.run_id / "metrics.csv")
+        for run in runs:
+            if run.scenario == scenario:
+                curve = _curve(run.run_dir / "metrics.csv")
                 if curve:
                     curves.setdefault(run.variant, []).append(curve)
         for variant, seeds in curves.items():
@@ -467,16 +489,27 @@ def write_learning_curves(sweep: Sweep, path: Path) -> None:
     plt.close(fig)
 
 
+def run_folders(sweep: Sweep) -> list[RunFolder]:
+    return [RunFolder(sweep.out / "runs" / run.run_id, run.run_id, run.variant, run.scenario.name, run.config)
+            for run in sweep.runs]
+
+
 def collect_results(sweep: Sweep, results: Path) -> list[Path]:
     """Write runs.csv, runs.md and learning_curves.png for every run of `sweep` into `results`."""
+    return write_results(run_folders(sweep), results)
+
+
+def write_results(runs: list[RunFolder], results: Path) -> list[Path]:
+    """Write runs.csv, runs.md and learning_curves.png for `runs` into `results` (also what
+    `python -m policies.report --runs` writes for plain run folders)."""
     results.mkdir(parents=True, exist_ok=True)
-    rows = [_row(run, read_summary(sweep.out / "runs" / run.run_id)) for run in sweep.runs]
+    rows = [_row(run, read_summary(run.run_dir)) for run in runs]
     with (results / "runs.csv").open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=RUNS_FIELDS)
         writer.writeheader()
         writer.writerows(rows)
     write_markdown(rows, results / "runs.md")
-    write_learning_curves(sweep, results / "learning_curves.png")
+    write_learning_curves(runs, results / "learning_curves.png")
     return [results / "runs.csv", results / "runs.md", results / "learning_curves.png"]
 
 
@@ -498,4 +531,5 @@ def cli_main(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["RunSpec", "Sweep", "SweepConfigError", "cli_main", "collect_results", "load_sweep", "run_sweep"]
+__all__ = ["RunFolder", "RunSpec", "Sweep", "SweepConfigError", "cli_main", "collect_results", "load_sweep", "run_sweep",
+           "variant_name", "write_results"]
