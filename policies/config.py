@@ -35,6 +35,11 @@ class TrainConfig:
     """E: env copies stepped at once; every step adds E transitions."""
     start_jitter_m: float = 0.0
     """Uniform ± jitter of the UAV start positions per training episode (0 = the paper's fixed starts)."""
+    dynamics_spread: float = 0.0
+    """s in [0, 1): every training episode draws each UAV's response parameters uniformly in
+    p(1 ± s) for the dead time and time constant, p(1 ± s/6) for the speed gain and p(1 ± 2s/3)
+    for the limits (`sim.dynamics.Spread.of`), around the scenario's non-ideal `[dynamics]`;
+    evaluation flies the nominal ones (0 = no randomisation)."""
     updates_per_step: float = 1.0
     """Gradient updates per vector env step (E transitions); fractions accumulate."""
     batch_size: int = 256
@@ -107,6 +112,8 @@ class TrainConfig:
     """torch intra-op threads on CPU (0 = min(cores, 4))."""
 
     def __post_init__(self) -> None:
+        if not 0.0 <= self.dynamics_spread < 1.0:
+            raise ValueError(f"dynamics_spread must be in [0, 1), got {self.dynamics_spread}")
         if not 0.0 <= self.demo_fraction <= 1.0:
             raise ValueError(f"demo_fraction must be in [0, 1], got {self.demo_fraction}")
         if self.algorithm in DDPG_ALGORITHMS and (self.bc_weight > 0.0 or self.bc_pretrain_updates > 0):

@@ -9,8 +9,12 @@ With `demo_episodes` the planner's flights (`policies.demonstrations`) fill a se
 and every mini-batch draws `demo_fraction` of its rows from it (RLPD); a SAC actor may first
 be behaviour-cloned on them for `bc_pretrain_updates` steps.
 
+With `dynamics_spread` s > 0 every training episode flies vehicles whose response parameters
+are drawn around the scenario's `[dynamics]` (`sim.env.BatchedEnv`), so one checkpoint copes
+with the real vehicle's lag and latency rather than only the fitted ones.
+
 Every `eval_every_episodes` finished episodes the actors are evaluated deterministically
-from the scenario's fixed start (as a flight would fly them); `best.pt` keeps the best such
+from the scenario's fixed start, on its nominal dynamics (as a flight would fly them); `best.pt` keeps the best such
 evaluation (full collection first, then fewest steps) and `summary.json` records the first
 time it reached 100 % collection.
 
@@ -215,7 +219,8 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
 
     # The wall clock starts before the demonstrations are flown: they are part of the cost.
     start_wall = time.perf_counter() - progress.wall_s
-    env = sim.make_env(scenario, num_envs=config.num_envs, device=dev, start_jitter_m=config.start_jitter_m)
+    env = sim.make_env(scenario, num_envs=config.num_envs, device=dev, start_jitter_m=config.start_jitter_m,
+                       dynamics_spread=config.dynamics_spread)
     buffer = ReplayBuffer(config.buffer_size, scenario.num_uavs, scenario.obs_dim, device=dev)
     demos = None
     if config.demo_episodes > 0:
@@ -323,6 +328,7 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
 
                     if progress.episodes >= next_eval or progress.episodes >= stop_at:
                         next_eval = progress.episodes + config.eval_every_episodes
+                        # The nominal dynamics, whatever the training episodes drew.
                         result = evaluate(scenario, policy, episodes=1, seed=config.seed)
                         record = {
                             "episode": progress.episodes,
@@ -394,8 +400,22 @@ def _write_summary(
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
 
 
+def dynamics_spread_option(spread: float | None, scenario: Scenario) -> float | None:
+    """`--dynamics-spread FRACTION`, checked: in [0, 1), and only on a non-ideal response."""
+    if spread is None:
+        return None
+    if not (0.0 <= spread < 1.0):
+        raise argparse.ArgumentTypeError(f"--dynamics-spread {spread}: must be a fraction in [0, 1) (0.3 = ±30 % lag and latency)")
+    if spread > 0.0 and scenario.dynamics.is_ideal:
+        raise argparse.ArgumentTypeError(
+            "--dynamics-spread: the scenario flies the ideal response, which has no dead time, lag or gain "
+            "to randomise; give a response model too (--dynamics px4, ardupilot or a fitted FILE)")
+    return spread
+
+
 def cli_main(args: argparse.Namespace) -> int:
-    """`agrifleet train SCENARIO --algo A [--preset paper|cpu] [--seed S] [--episodes M] [--out DIR] [--resume DIR]`.
+    """`agrifleet train SCENARIO --algo A [--preset paper|cpu] [--seed S] [--episodes M] [--out DIR] [--resume DIR]
+    [--dynamics px4|ardupilot|FILE] [--dynamics-spread FRACTION]`.
 
     Bad input raises `ScenarioError`, `CheckpointError` or `argparse.ArgumentTypeError`
     (an option value); the command line prints them."""
@@ -404,6 +424,7 @@ def cli_main(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     scenario = with_dynamics(sim.load_scenario(args.scenario), args.dynamics)
+    spread = dynamics_spread_option(getattr(args, "dynamics_spread", None), scenario)
     if args.resume:
         out = Path(args.resume)
         payload = read_checkpoint(out / "last.pt")
@@ -415,6 +436,9 @@ def cli_main(args: argparse.Namespace) -> int:
             other = " with other parameters" if trained_on.model == scenario.dynamics.model else ""
             raise CheckpointError(f"{out}: run was trained on the {trained_on.model} dynamics{other}, not "
                                   f"{scenario.dynamics.model}; resume it with the --dynamics it was started with")
+        if spread is not None and spread != config.dynamics_spread:
+            raise CheckpointError(f"{out}: run was trained with --dynamics-spread {config.dynamics_spread}, not {spread}; "
+                                  f"resume it with the spread it was started with")
         if args.episodes is not None:
             config = replace(config, episodes=args.episodes)
         resume = True
@@ -424,8 +448,11 @@ def cli_main(args: argparse.Namespace) -> int:
             overrides["stop_after_solved_episodes"] = args.stop_after_solved
         if args.threads is not None:
             overrides["threads"] = args.threads
+        overrides["dynamics_spread"] = spread
         config = make_config(args.preset, **overrides)
-        out = Path(args.out or f"runs/{config.algorithm}-{trained_name(scenario)}-{config.preset}-s{config.seed}")
+        # A randomised run gets its own default folder beside the nominal one (…-px4-spread0.3-cpu-s0).
+        randomised = f"-spread{config.dynamics_spread:g}" if config.dynamics_spread > 0.0 else ""
+        out = Path(args.out or f"runs/{config.algorithm}-{trained_name(scenario)}{randomised}-{config.preset}-s{config.seed}")
         resume = False
     result = train(scenario, config, out, device=args.device, resume=resume)
     p = result.progress

@@ -33,6 +33,17 @@ commanded speed.
 State per UAV (`VehicleState`): w, a, the first lag stage m, and the last n + 2 commands.
 Functions are pure and run on numpy arrays (one vehicle, e.g. the mock) or torch tensors
 (batches [E, K]), like the rest of `sim`. The fitted presets live in `PRESETS`.
+
+Domain randomisation (training a policy that copes with the real vehicle, not only the fit):
+`sample_dynamics` draws a `SampledDynamics`, whose parameters are arrays over the leading
+axes [E, K] (one vehicle per UAV of every copy), each uniform around the preset's p,
+    p_ek = p (1 + s_p (2 u_ek − 1)),   u_ek ~ U[0, 1)   so p_ek ∈ [p (1 − s_p), p (1 + s_p)),
+and `respond` flies each UAV with its own: the dead time becomes a per-UAV gather into the
+command history (n_ek = ⌊τ_d,ek / δt⌋, f_ek = τ_d,ek / δt − n_ek), whose length comes from the
+largest dead time the spread allows, n_max + 2 with n_max = ⌊τ_d (1 + s_τd) / δt⌋. A parameter
+that is 0 or infinite in the preset (PX4's dead time, a limit the fit left out) has nothing
+to scale and stays the preset's scalar. With every s_p = 0 the per-UAV path computes exactly
+what the scalar `Dynamics` path computes.
 """
 
 from __future__ import annotations
@@ -104,6 +115,112 @@ def custom(**parameters: float) -> Dynamics:
     return replace(IDEAL, model="custom", **parameters)
 
 
+PerUav = Any
+"""A parameter of `SampledDynamics`: a float (the same for every UAV) or a float64 array
+(numpy or torch) broadcastable to the leading axes [E, K]."""
+
+
+@dataclass(frozen=True)
+class Spread:
+    """Relative half-widths s_p of the uniform draws around a preset's parameters.
+
+    Defaults, for `--dynamics-spread 0.3` (`Spread.of`):
+    - dead time and time constant ±30 %: SITL has no radio link or companion computer in
+      the loop, and a real airframe's lag follows its mass, battery and tuning, so these are
+      the parameters least likely to carry over from the SITL fit; the fit itself moves τ by
+      tens of percent (PX4's went from 1.15 s to 1.38 s when K was left out);
+    - speed gain ±5 %: K is well identified (PX4 0.91 ± 0.02 over three vehicles); ±5 % is
+      more than twice that scatter, and a wider range would teach the policy to distrust the
+      speed it commands;
+    - limits (a_max, j_max, v_max) ±20 %: they are tuning parameters set per airframe
+      (ArduCopter WPNAV_ACCEL, libraries/AC_WPNav/AC_WPNav.cpp; PX4 MPC_ACC_HOR and
+      MPC_JERK_AUTO, src/modules/mc_pos_control); ±20 % covers ArduCopter's default 2.5 m/s²
+      beside the fitted 2.34 and a moderately retuned copter.
+    The PX4 preset's dead time is 0 (the fit found none) and it has no a_max, so its draws
+    vary τ, K and j_max only.
+    """
+
+    dead_time: float = 0.3
+    time_constant: float = 0.3
+    speed_gain: float = 0.05
+    limits: float = 0.2
+
+    @classmethod
+    def of(cls, lag: float) -> Spread:
+        """The default proportions for a lag/latency spread `lag` = s: s on τ_d and τ,
+        s/6 on K, 2s/3 on the limits (s = 0.3 gives the defaults)."""
+        if not 0.0 <= lag < 1.0:
+            raise ValueError(f"dynamics spread must be in [0, 1), got {lag}")
+        return cls(dead_time=lag, time_constant=lag, speed_gain=lag / 6.0, limits=2.0 * lag / 3.0)
+
+
+@dataclass(frozen=True)
+class SampledDynamics:
+    """A response model whose parameters may differ per UAV (`PerUav`); the field names are
+    `Dynamics`'s, so `respond` reads either. `dead_time_max_s` bounds every dead time: it
+    fixes the command history's length, the same for every copy and every draw."""
+
+    model: ModelName
+    lag_order: int
+    dead_time_s: PerUav
+    time_constant_s: PerUav
+    accel_max_mps2: PerUav
+    jerk_max_mps3: PerUav
+    speed_max_mps: PerUav
+    speed_gain: PerUav
+    dead_time_max_s: float
+
+    @property
+    def is_ideal(self) -> bool:
+        return False
+
+    def history_steps(self, step_s: float) -> int:
+        """n_max + 2 past commands, for the longest dead time the draw allows."""
+        return int(math.floor(self.dead_time_max_s / step_s + 1e-9)) + 2
+
+
+def sample_dynamics(
+    dynamics: Dynamics, spread: Spread, shape: tuple[int, ...], generator: torch.Generator,
+) -> SampledDynamics:
+    """Parameters for `shape` vehicles (e.g. (E, K)), each p_ek = p (1 + s_p (2u − 1)) with
+    u ~ U[0, 1) from `generator`: float64 tensors on its device, in [p (1 − s_p), p (1 + s_p)).
+    A finite non-zero parameter is drawn even when s_p = 0 (every UAV then flies p, through
+    the per-UAV path); 0 and ∞ stay the preset's scalars and draw nothing. The lag order is
+    structure, not a parameter, and is kept. Draws go in a fixed order (τ_d, τ, a_max, j_max,
+    v_max, K), so a seeded generator gives the same vehicles."""
+    if dynamics.is_ideal:
+        raise ValueError("the ideal response has no lag, dead time or gain to randomise")
+
+    def draw(value: float, s: float) -> PerUav:
+        if value == 0.0 or math.isinf(value):
+            return value
+        u = torch.rand(shape, generator=generator, dtype=torch.float64, device=generator.device)
+        return value * (1.0 + s * (2.0 * u - 1.0))
+
+    return SampledDynamics(
+        model=dynamics.model,
+        lag_order=dynamics.lag_order,
+        dead_time_s=draw(dynamics.dead_time_s, spread.dead_time),
+        time_constant_s=draw(dynamics.time_constant_s, spread.time_constant),
+        accel_max_mps2=draw(dynamics.accel_max_mps2, spread.limits),
+        jerk_max_mps3=draw(dynamics.jerk_max_mps3, spread.limits),
+        speed_max_mps=draw(dynamics.speed_max_mps, spread.limits),
+        speed_gain=draw(dynamics.speed_gain, spread.speed_gain),
+        dead_time_max_s=dynamics.dead_time_s * (1.0 + spread.dead_time),
+    )
+
+
+def _per_uav(x: Any) -> bool:
+    return isinstance(x, (np.ndarray, torch.Tensor))
+
+
+def _vector_factor(value: Any, like: Any) -> Any:
+    """A per-UAV float64 parameter [..] as a factor on vectors [.., 2] in `like`'s dtype."""
+    if isinstance(like, torch.Tensor):
+        return value.to(like.dtype)[..., None]
+    return np.asarray(value, dtype=like.dtype)[..., None]
+
+
 @dataclass(frozen=True)
 class VehicleState:
     """The response model's state; leading axes are the batch and the UAVs."""
@@ -114,7 +231,7 @@ class VehicleState:
     commands_mps: Any  # [..., L, 2] the last L commands, newest first
 
 
-def rest_state(like: Any, shape: tuple[int, ...], dynamics: Dynamics, step_s: float) -> VehicleState:
+def rest_state(like: Any, shape: tuple[int, ...], dynamics: Dynamics | SampledDynamics, step_s: float) -> VehicleState:
     """A vehicle at rest that has been commanded 0 (hovering); `shape` is the leading axes."""
     length = dynamics.history_steps(step_s)
     if isinstance(like, torch.Tensor):
@@ -126,30 +243,78 @@ def rest_state(like: Any, shape: tuple[int, ...], dynamics: Dynamics, step_s: fl
     return VehicleState(zeros(2), zeros(2), zeros(2), zeros(length, 2))
 
 
-def clip_norm(x: Any, limit: float) -> Any:
-    """x scaled down to |x| <= limit along the last axis (unchanged for an infinite limit)."""
-    if math.isinf(limit):
+def clip_norm(x: Any, limit: Any) -> Any:
+    """x scaled down to |x| <= limit along the last axis (unchanged for an infinite limit);
+    `limit` a float or a per-UAV float64 array over x's leading axes."""
+    if not _per_uav(limit) and math.isinf(limit):
         return x
     xp = namespace(x)
     norm = xp.sqrt((x * x).sum(-1))[..., None]
-    return x * (limit / norm.clip(1e-12)).clip(None, 1.0)
+    if not _per_uav(limit):
+        return x * (limit / norm.clip(1e-12)).clip(None, 1.0)
+    limit = _vector_factor(limit, x)
+    # torch computes float / tensor as reciprocal(tensor) · float (Tensor.__rtruediv__): the
+    # same order here, so that a zero spread flies bit for bit what the scalar limit flies.
+    scale = norm.clip(1e-12).reciprocal() * limit if xp is torch else limit / norm.clip(1e-12)
+    return x * scale.clip(None, 1.0)
 
 
-def respond(state: VehicleState, command_mps: Any, dynamics: Dynamics, step_s: float) -> VehicleState:
-    """One step δt: the flown velocity after commanding `command_mps` ([..., 2]) this step."""
+def delayed_command(history: Any, dead_time_s: PerUav, step_s: float) -> Any:
+    """r_t / K: the step-mean of the command delayed by τ_d = (n + f) δt, from the history
+    [..., L, 2] (newest first); per UAV a gather of entries n and n + 1 when τ_d is an array."""
+    if not _per_uav(dead_time_s):
+        delay = dead_time_s / step_s
+        whole = int(math.floor(delay + 1e-9))
+        frac = max(delay - whole, 0.0)
+        target = history[..., whole, :]
+        if frac > 1e-9:
+            target = (1.0 - frac) * target + frac * history[..., whole + 1, :]
+        return target
+    xp = namespace(dead_time_s)
+    delay = dead_time_s / step_s
+    whole = xp.floor(delay + 1e-9)
+    frac = (delay - whole).clip(0.0, None)
+    frac = frac * (frac > 1e-9)  # as the scalar path: a whole number of steps does not blend
+    last = history.shape[-2] - 1
+    if xp is torch:
+        index = whole.to(torch.int64).clamp(0, last - 1).expand(history.shape[:-2])[..., None, None]
+        index = index.expand(index.shape[:-1] + (2,))
+        now, before = history.gather(-2, index)[..., 0, :], history.gather(-2, index + 1)[..., 0, :]
+    else:
+        index = np.broadcast_to(np.clip(whole.astype(np.int64), 0, last - 1), history.shape[:-2])[..., None, None]
+        now = np.take_along_axis(history, index, -2)[..., 0, :]
+        before = np.take_along_axis(history, index + 1, -2)[..., 0, :]
+    return _vector_factor(1.0 - frac, history) * now + _vector_factor(frac, history) * before
+
+
+def lag_factor(time_constant_s: PerUav, step_s: float) -> PerUav:
+    """α = 1 − exp(−δt / τ) (1 for τ = 0), a float or per UAV in float64.
+
+    numpy arrays (one vehicle's few UAVs) take libm's exp element by element, the scalar
+    path's own, so they match it bit for bit; torch's float64 exp may differ from libm's in
+    the last bit, which the cast to the env's float32 removes save for about 2⁻²⁹ of τ."""
+    if not _per_uav(time_constant_s):
+        return 1.0 - math.exp(-step_s / time_constant_s) if time_constant_s > 0.0 else 1.0
+    if isinstance(time_constant_s, np.ndarray):
+        return np.vectorize(lambda tau: lag_factor(float(tau), step_s), otypes=[np.float64])(time_constant_s)
+    return 1.0 - torch.exp(-step_s / time_constant_s)  # τ = 0: exp(−∞) = 0, α = 1
+
+
+def respond(state: VehicleState, command_mps: Any, dynamics: Dynamics | SampledDynamics, step_s: float) -> VehicleState:
+    """One step δt: the flown velocity after commanding `command_mps` ([..., 2]) this step;
+    `dynamics` a `Dynamics` (every UAV alike) or a `SampledDynamics` (per UAV)."""
     xp = namespace(command_mps)
     cat = torch.cat if xp is torch else np.concatenate
     history = cat([command_mps[..., None, :], state.commands_mps[..., :-1, :]], -2)
-    delay = dynamics.dead_time_s / step_s
-    whole = int(math.floor(delay + 1e-9))
-    frac = max(delay - whole, 0.0)
-    target = history[..., whole, :]
-    if frac > 1e-9:
-        target = (1.0 - frac) * target + frac * history[..., whole + 1, :]
-    if dynamics.speed_gain != 1.0:
-        target = dynamics.speed_gain * target
-    tau = dynamics.time_constant_s
-    alpha = 1.0 - math.exp(-step_s / tau) if tau > 0.0 else 1.0
+    target = delayed_command(history, dynamics.dead_time_s, step_s)
+    gain = dynamics.speed_gain
+    if _per_uav(gain):
+        target = _vector_factor(gain, target) * target
+    elif gain != 1.0:
+        target = gain * target
+    alpha = lag_factor(dynamics.time_constant_s, step_s)
+    if _per_uav(alpha):
+        alpha = _vector_factor(alpha, target)
     lagged = state.lagged_mps
     if dynamics.lag_order == 2:
         lagged = lagged + alpha * (target - lagged)
@@ -170,6 +335,7 @@ def stop(state: VehicleState, stopped: Any) -> VehicleState:
 
 
 __all__ = [
-    "IDEAL", "MODELS", "PARAMETERS", "PRESETS", "Dynamics", "VehicleState",
-    "clip_norm", "custom", "preset", "respond", "rest_state", "stop",
+    "IDEAL", "MODELS", "PARAMETERS", "PRESETS", "Dynamics", "SampledDynamics", "Spread",
+    "VehicleState", "clip_norm", "custom", "delayed_command", "lag_factor", "preset", "respond", "rest_state",
+    "sample_dynamics", "stop",
 ]

@@ -12,6 +12,12 @@ The scenario's `[dynamics]` decides how the UAVs fly the commanded velocity: `id
 the paper's kinematics as they are (`sim.kinematics.advance`); any other model carries a
 `VehicleState` per UAV and moves the UAVs, and charges their energy, at the flown velocity
 (`sim.kinematics.advance_responding`, `sim.dynamics`).
+
+Domain randomisation: `BatchedEnv(..., dynamics_spread=s)` gives every UAV of every copy its
+own response parameters (`sim.dynamics.sample_dynamics`, `Spread.of(s)`), drawn afresh from
+the env's generator whenever the copy resets, so each training episode flies a slightly
+different vehicle; they travel in `WorldState.dynamics`. The single-copy numpy `transition`
+and every env built with s = 0 fly the scenario's nominal `Dynamics`.
 """
 
 from __future__ import annotations
@@ -23,7 +29,7 @@ import numpy as np
 import torch
 
 from sim.arrays import namespace
-from sim.dynamics import VehicleState, rest_state
+from sim.dynamics import SampledDynamics, Spread, VehicleState, rest_state, sample_dynamics
 from sim.collection import collect, nearest_unserviced_sq, pair_distance_sq_m2, served_rates_bps
 from sim.energy import step_energy_j
 from sim.kinematics import advance, advance_responding, safety_flag, separation_conflict
@@ -47,6 +53,7 @@ class WorldState:
     safety_events: Any  # [..., K] steps with C_k = 1 so far
     distance_sq_m2: Any  # [..., K, N] d²_kn at xy_m, kept so the next step need not recompute it
     vehicle: VehicleState | None = None  # [..., K, ...] the response model's state; None when ideal
+    dynamics: SampledDynamics | None = None  # [..., K] per-UAV response parameters; None: the scenario's
 
 
 @dataclass(frozen=True)
@@ -58,8 +65,12 @@ class StepResult:
     completed: Any  # [...] every sensor empty
 
 
-def initial_state(scenario: Scenario, like: Any, batch: tuple[int, ...] = (), start_xy_m: Any = None) -> WorldState:
-    """Start of an episode: UAVs at their start positions, at rest, sensors full."""
+def initial_state(
+    scenario: Scenario, like: Any, batch: tuple[int, ...] = (), start_xy_m: Any = None,
+    dynamics: SampledDynamics | None = None,
+) -> WorldState:
+    """Start of an episode: UAVs at their start positions, at rest, sensors full; `dynamics`
+    (per UAV, [*batch, K]) replaces the scenario's response model for this episode."""
     xp = namespace(like)
     k, n = scenario.num_uavs, scenario.num_sensors
 
@@ -84,7 +95,8 @@ def initial_state(scenario: Scenario, like: Any, batch: tuple[int, ...] = (), st
         steps=full((), 0, int_t),
         safety_events=full((k,), 0, int_t),
         distance_sq_m2=pair_distance_sq_m2(xy, sensors, scenario.radio.altitude_m),
-        vehicle=None if scenario.dynamics.is_ideal else rest_state(like, batch + (k,), scenario.dynamics, scenario.step_s),
+        vehicle=None if scenario.dynamics.is_ideal else rest_state(like, batch + (k,), dynamics or scenario.dynamics, scenario.step_s),
+        dynamics=dynamics,
     )
 
 
@@ -102,7 +114,7 @@ def transition(state: WorldState, action: Any, scenario: Scenario, sensor_xy_m: 
         flown_speed = speed
     else:
         xy, speed, heading, vehicle, left_field = advance_responding(
-            state.xy_m, state.speed_mps, state.heading_rad, vehicle, action, flight, scenario.dynamics,
+            state.xy_m, state.speed_mps, state.heading_rad, vehicle, action, flight, state.dynamics or scenario.dynamics,
             scenario.step_s, scenario.field_size_m,
         )
         flown_speed = namespace(speed).sqrt((vehicle.velocity_mps * vehicle.velocity_mps).sum(-1))
@@ -133,6 +145,7 @@ def transition(state: WorldState, action: Any, scenario: Scenario, sensor_xy_m: 
         safety_events=state.safety_events + flag,
         distance_sq_m2=distance_sq,
         vehicle=vehicle,
+        dynamics=state.dynamics,
     )
     return StepResult(new_state, reward, terminated, truncated, completed)
 
@@ -152,6 +165,9 @@ class BatchedEnv:
     terminated [E], truncated [E], info. Actions outside [-1, 1] are clipped (documented
     clip); NaN or infinite actions and wrong shapes raise ValueError.
 
+    `dynamics_spread` s in [0, 1): 0 flies the scenario's response model; s > 0 draws every
+    UAV's parameters per episode (`Spread.of(s)`), seeded by `reset(seed)` like the jitter.
+
     info carries, for every copy, the figures of the episode as of this step (for copies
     that just finished: of the episode that ended, before the reset):
     `final_obs` [E, K, D], `collected_fraction` [E], `energy_j` [E, K],
@@ -166,9 +182,11 @@ class BatchedEnv:
         start_jitter_m: float = 0.0,
         dtype: torch.dtype = torch.float32,
         compile: bool = False,
+        dynamics_spread: float = 0.0,
     ) -> None:
         if num_envs < 1:
             raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        self.spread = randomisation(scenario, dynamics_spread)
         self.scenario = scenario
         self.num_envs = num_envs
         self.device = torch.device(device)
@@ -198,13 +216,16 @@ class BatchedEnv:
             noise = torch.empty((count,) + tuple(base.shape), dtype=base.dtype, device=self.device)
             noise.uniform_(-self.start_jitter_m, self.start_jitter_m, generator=self._generator)
             start = (base + noise).clamp(0.0, self.scenario.field_size_m)
-        return initial_state(self.scenario, self._like, (count,), start)
+        dynamics = None
+        if self.spread is not None:
+            dynamics = sample_dynamics(self.scenario.dynamics, self.spread, (count, self.num_agents), self._generator)
+        return initial_state(self.scenario, self._like, (count,), start, dynamics)
 
     def observe(self, state: WorldState | None = None) -> torch.Tensor:
         return observe_state(state or self.state, self.scenario, self.sensor_xy_m, self.volume_bits)
 
     def reset(self, seed: int | None = None) -> torch.Tensor:
-        """Start every copy afresh; `seed` fixes the start jitter (if any)."""
+        """Start every copy afresh; `seed` fixes the start jitter and the drawn dynamics (if any)."""
         if seed is not None:
             self._generator.manual_seed(int(seed))
         self.state = self._fresh(self.num_envs)
@@ -246,12 +267,26 @@ class BatchedEnv:
         return obs, result.reward, result.terminated, result.truncated, info
 
 
-def _where(done: torch.Tensor, fresh: Any, old: Any) -> Any:
-    """`fresh` where `done` [E], else `old`, field by field through (nested) state dataclasses."""
-    if old is None:
+def randomisation(scenario: Scenario, dynamics_spread: float) -> Spread | None:
+    """The spread a `BatchedEnv` draws its vehicles with (None for s = 0); ValueError for s
+    outside [0, 1) or s > 0 on the ideal response, which has nothing to vary."""
+    if not 0.0 <= dynamics_spread < 1.0:
+        raise ValueError(f"dynamics_spread must be in [0, 1) (a fraction of each parameter), got {dynamics_spread}")
+    if dynamics_spread == 0.0:
         return None
+    if scenario.dynamics.is_ideal:
+        raise ValueError("dynamics_spread needs a response model (e.g. --dynamics px4): the ideal response "
+                         "has no dead time, lag or gain to randomise")
+    return Spread.of(dynamics_spread)
+
+
+def _where(done: torch.Tensor, fresh: Any, old: Any) -> Any:
+    """`fresh` where `done` [E], else `old`, field by field through (nested) state dataclasses;
+    a leaf that is not a tensor (None, a scalar parameter, the model name) is the same in both."""
     if isinstance(old, torch.Tensor):
         return torch.where(done.view((-1,) + (1,) * (old.dim() - 1)), fresh, old)
+    if not hasattr(old, "__dataclass_fields__"):
+        return old
     return type(old)(**{name: _where(done, getattr(fresh, name), getattr(old, name)) for name in old.__dataclass_fields__})
 
 
@@ -261,9 +296,12 @@ def make_env(
     device: str | torch.device = "cpu",
     start_jitter_m: float = 0.0,
     compile: bool = False,
+    dynamics_spread: float = 0.0,
 ) -> BatchedEnv:
-    """E independent copies of `scenario` stepped at once on torch tensors."""
-    return BatchedEnv(scenario, num_envs=num_envs, device=device, start_jitter_m=start_jitter_m, compile=compile)
+    """E independent copies of `scenario` stepped at once on torch tensors (`dynamics_spread`:
+    per-episode randomised response parameters, see `BatchedEnv`)."""
+    return BatchedEnv(scenario, num_envs=num_envs, device=device, start_jitter_m=start_jitter_m, compile=compile,
+                      dynamics_spread=dynamics_spread)
 
 
 __all__ = ["BatchedEnv", "StepResult", "WorldState", "initial_state", "make_env", "observe_state", "transition"]

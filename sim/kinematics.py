@@ -18,7 +18,7 @@ import math
 from typing import Any
 
 from sim.arrays import eye_bool, namespace
-from sim.dynamics import Dynamics, VehicleState, respond, stop
+from sim.dynamics import Dynamics, SampledDynamics, VehicleState, respond, stop
 from sim.scenario import Flight
 
 
@@ -49,7 +49,7 @@ def advance(
 
 def advance_responding(
     xy_m: Any, speed_mps: Any, heading_rad: Any, vehicle: VehicleState, action: Any, flight: Flight,
-    dynamics: Dynamics, step_s: float, field_size_m: float,
+    dynamics: Dynamics | SampledDynamics, step_s: float, field_size_m: float,
 ) -> tuple[Any, Any, Any, VehicleState, Any]:
     """`advance` for a vehicle that flies the commanded velocity through `sim.dynamics`.
 

@@ -113,6 +113,8 @@ def build_parser() -> argparse.ArgumentParser:
     mock.add_argument("--autopilot", choices=["px4", "ardupilot"], default="px4",
                       help="which autopilot the mocks behave like (default px4)")
     mock.add_argument("--vehicles", type=int, default=None, metavar="K", help="how many (default: the scenario's K)")
+    mock.add_argument("--first-vehicle", type=int, default=0, metavar="I",
+                      help="be the scenario's vehicles I..I+K-1 (their start points), system ids 1..K: one shard of a larger fleet")
     mock.add_argument("--base-port", type=cli_args.udp_port, default=None,
                       help="vehicle i sends to 127.0.0.1:BASE+i (default 14540); with --tcp listens on BASE+10*i (default 5760)")
     mock.add_argument("--tcp", action="store_true", help="serve TCP as ArduPilot SITL does (5760, 5770, ...) instead of UDP")
@@ -193,6 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
                        help="stop this many episodes after the first 100 %% deterministic evaluation")
     train.add_argument("--threads", type=cli_args.positive_int, default=None, help="torch CPU threads (default: the preset's; cpu 1, paper min(cores, 4))")
     _add_dynamics_option(train)
+    train.add_argument("--dynamics-spread", type=float, default=None, metavar="FRACTION",
+                       help="randomise every training episode's vehicle around --dynamics: s = ±s on dead time and "
+                            "lag, ±s/6 on the speed gain, ±2s/3 on the limits (0 <= s < 1; e.g. 0.3)")
     train.set_defaults(handler=_outside_fleet("train"))
 
     evaluate = verbs.add_parser("eval", help="evaluate a policy deterministically (collection, completion steps, energy)")

@@ -12,7 +12,7 @@ from fleet.cli.main import main as agrifleet
 from policies.checkpoint import read_checkpoint
 from policies.config import ALGORITHMS, make_config
 from policies.train import train
-from sim.scenario import Scenario, parse_scenario
+from sim.scenario import Scenario, parse_scenario, with_dynamics
 
 TINY = {
     "num_envs": 4, "warmup_steps": 40, "learning_starts": 64, "batch_size": 32, "actor_width": 16, "critic_width": 32,
@@ -95,3 +95,38 @@ def test_cli_errors_are_messages(short_path: Path, tmp_path: Path, capsys: pytes
     assert agrifleet(["train", str(short_path), "--resume", str(tmp_path)]) == 2
     assert "no such checkpoint" in capsys.readouterr().err
 
+
+
+def test_cli_trains_on_randomised_px4_dynamics(short_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert agrifleet(["train", str(short_path), "--algo", "matrs", "--preset", "cpu", "--episodes", "2", "--out", str(out),
+                      "--device", "cpu", "--dynamics", "px4", "--dynamics-spread", "0.3"]) == 0
+    payload = read_checkpoint(out / "last.pt")
+    assert payload["config"]["dynamics_spread"] == 0.3
+    assert payload["scenario"]["dynamics"]["model"] == "px4"  # the nominal preset, what eval and fly use
+    assert len(rows(out / "eval.csv")) == 1
+    capsys.readouterr()
+    # A resume must keep the spread it was started with.
+    assert agrifleet(["train", str(short_path), "--resume", str(out), "--dynamics", "px4", "--dynamics-spread", "0.1"]) == 2
+    assert "--dynamics-spread 0.3" in capsys.readouterr().err
+
+
+def test_randomised_dynamics_change_the_training_episodes(short: Scenario, tmp_path: Path) -> None:
+    px4 = with_dynamics(short, "px4")
+    for spread in (0.0, 0.3):
+        config = make_config("cpu", algorithm="matrs", **{**TINY, "episodes": 4, "dynamics_spread": spread})
+        train(px4, config, tmp_path / str(spread), device="cpu", show_progress=False)
+    reward = lambda run: [r["reward"] for r in rows(tmp_path / run / "metrics.csv")]
+    assert reward("0.0") != reward("0.3")
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--dynamics-spread", "0.3"], "ideal response"),
+    (["--dynamics", "px4", "--dynamics-spread", "1.0"], "[0, 1)"),
+    (["--dynamics", "px4", "--dynamics-spread", "-0.1"], "[0, 1)"),
+])
+def test_cli_refuses_a_meaningless_dynamics_spread(extra: list[str], message: str, short_path: Path, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    assert agrifleet(["train", str(short_path), "--preset", "cpu", "--out", str(tmp_path / "run"), *extra]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
