@@ -127,6 +127,20 @@ def parse_system_map(items: list[str] | None, num_uavs: int) -> dict[int, int] |
     return mapping
 
 
+def event_loop_factory(kind: str = "auto") -> Any:
+    """uvloop's event loop factory when installed (`pip install agrifleet[fast]`; "auto") or
+    asked for ("uvloop"), else None: asyncio's own (as "asyncio")."""
+    if kind == "asyncio":
+        return None
+    try:
+        import uvloop
+    except ImportError:
+        if kind == "uvloop":
+            raise
+        return None
+    return uvloop.new_event_loop
+
+
 def free_base_port(count: int, host: str = "127.0.0.1", stride: int = 1, tcp: bool = False) -> int:
     """A base port whose base + stride·i (i < count) are all free UDP (or TCP) ports, checked
     by binding them: the mocks' UDP ports, or SITL-style TCP ports 10 apart."""
@@ -210,7 +224,8 @@ def cli_main(args: argparse.Namespace) -> int:
 
     policy = load_policy(args.policy, scenario)
     try:
-        return asyncio.run(_fly(args, scenario, policy, system_ids))
+        with asyncio.Runner(loop_factory=event_loop_factory()) as runner:
+            return runner.run(_fly(args, scenario, policy, system_ids))
     except asyncio.CancelledError:
         # The second Ctrl-C cancels the mission task; the exit stack has closed links and log.
         print("interrupted again: quit without waiting for the landing; check that every vehicle is down",

@@ -11,9 +11,15 @@ Everything runs on the asyncio loop (datagram endpoints, streams, `add_reader` f
 call blocks. Framing is our own and per sender address, so interleaved datagrams of several
 vehicles never corrupt each other's frames, and a bad frame is counted and skipped. Every
 frame's header counts in its sender's sequence, whether or not the pinned pymavlink dialect
-knows its id (PX4 sends EVENT, CURRENT_MODE, … that it does not); pymavlink decodes the known
-ones. A TCP link connects in the background, retrying until the vehicle accepts, and reconnects
-after a drop; each outage is one logged line.
+knows its id (PX4 sends EVENT, CURRENT_MODE, … that it does not). Only the ids a subscriber
+reads are decoded (`DecodeSet`; HEARTBEAT always, for discovery); the other known ids have
+their checksum checked and are counted, logged and skipped by header, so a vehicle streaming
+at PX4's default rates costs the decode of what the mission uses, not of everything it sends.
+Messages without arrays or strings are decoded by a shorter path than pymavlink's generic
+`decode` that gives the same message object (`decode_frame`). UDP sockets are read with
+`loop.add_reader` and `recvfrom_into` until the socket is empty, one callback per readiness
+rather than per datagram. A TCP link connects in the background, retrying until the vehicle
+accepts, and reconnects after a drop; each outage is one logged line.
 """
 
 from __future__ import annotations
@@ -22,7 +28,8 @@ import asyncio
 import contextlib
 import logging
 import socket
-from collections.abc import Callable
+import struct
+from collections.abc import Callable, Container, Iterable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 from urllib.parse import urlsplit
@@ -35,6 +42,11 @@ GCS_SYSTEM_ID = 255
 GCS_COMPONENT_ID = 190
 HEARTBEAT_PERIOD_S = 1.0
 UDP_RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
+UDP_DATAGRAM_BYTES = 65536
+"""Receive buffer per read: a datagram may carry several frames (a router's), never more."""
+UDP_READS_PER_WAKE = 64
+"""Datagrams read from one socket per readiness callback at most, so that one flooded socket
+cannot starve the policy loops; the rest wait for the next turn of the event loop."""
 TCP_RETRY_S = 0.5
 """Wall seconds between attempts to reach a TCP vehicle that is not (or no longer) accepting."""
 TCP_STABLE_S = 5.0
@@ -52,6 +64,14 @@ FrameSink = Callable[[int, str, bytes, float], None]
 """(system id, 'rx' | 'tx', raw frame, mission time) for every frame in or out."""
 MessageHandler = Callable[[Any, float], None]
 """(decoded pymavlink message, mission time of arrival)."""
+FrameHandler = Callable[[int, float], None]
+"""(message id, mission time) of a frame of a known id its subscriber does not decode."""
+SkippedHandler = Callable[[int, int, float], None]
+"""(system id, message id, mission time) of a frame of a known id that was not decoded."""
+KNOWN_IDS: Container[int] = mavlink.mavlink_map
+"""Every id the pinned dialect can decode (and checksum: it knows their CRC extra)."""
+DISCOVERY_IDS = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT})
+"""What a system without a subscriber needs decoded: its HEARTBEAT makes it a vehicle."""
 
 
 class LinkError(RuntimeError):
@@ -142,24 +162,83 @@ class SystemStats:
         }
 
 
-class _DatagramProtocol(asyncio.DatagramProtocol):
-    def __init__(self, on_bytes: Callable[[bytes, Any], None]) -> None:
-        self._on_bytes = on_bytes
+@dataclass
+class DecodeSet:
+    """Which message ids a link decodes, per sender system id (the rest are skipped by header).
 
-    def datagram_received(self, data: bytes, addr: Any) -> None:
-        self._on_bytes(data, addr)
+    `default` holds for systems not in `of_system`: every known id for a link on its own,
+    `DISCOVERY_IDS` under a `MavlinkNetwork` until a subscriber says what it reads.
+    """
 
-    def error_received(self, exc: Exception) -> None:
-        # ICMP port-unreachable from a peer that went away: the silence watchdog handles it.
-        pass
+    default: Container[int] = field(default_factory=lambda: KNOWN_IDS)
+    of_system: dict[int, Container[int]] = field(default_factory=dict)
+
+
+_Plan = tuple[Any, struct.Struct, bytes, tuple[int, ...] | None]
+"""(message class, payload unpacker, CRC extra byte, wire → field order or None if the same)."""
+
+
+def _plan(msgid: int) -> _Plan | None:
+    """How to decode `msgid` without pymavlink's generic path; None for messages with arrays or
+    strings (their fields need splitting and NUL-stripping: pymavlink's `decode` does it)."""
+    msgtype = mavlink.mavlink_map[msgid]
+    if any(msgtype.array_lengths):
+        return None
+    order = tuple(msgtype.orders)
+    return (msgtype, msgtype.unpacker, bytes((msgtype.crc_extra,)),
+            None if order == tuple(range(len(order))) else order)
+
+
+_PLANS: dict[int, _Plan | None] = {msgid: _plan(msgid) for msgid in mavlink.mavlink_map}
+
+
+def frame_crc_ok(frame: bytes, msgid: int) -> bool:
+    """Whether a whole frame of a known id carries its right CRC-16/MCRF4XX (X.25) checksum: over
+    the header after the magic byte, the payload and the id's CRC extra (MAVLink 2 spec, "CRC")."""
+    end = len(frame) - (2 + (13 if frame[0] == MAVLINK2_MAGIC and frame[2] & MAVLINK2_SIGNED else 0))
+    extra = bytes((mavlink.mavlink_map[msgid].crc_extra,))
+    return mavlink.x25crc(frame[1:end] + extra).crc == frame[end] | frame[end + 1] << 8
+
+
+def decode_frame(decoder: Any, frame: bytes, msgid: int) -> Any:
+    """One whole frame of a known id as pymavlink's message object; raises on a bad checksum.
+
+    Unsigned MAVLink 2 messages without arrays or strings go the short way: checksum, the
+    payload padded with the zeros MAVLink 2 trims from its end, one `struct.unpack`, the fields
+    reordered from wire order (largest type first) to declaration order, and the same private
+    fields pymavlink's `MAVLink.decode` sets (`_header`, `_msgbuf`, `_payload`, `_crc`,
+    `_signed`). Everything else is `decoder.decode` itself.
+    """
+    plan = _PLANS[msgid]
+    if plan is None or frame[0] != MAVLINK2_MAGIC or frame[2] & MAVLINK2_SIGNED:
+        return decoder.decode(bytearray(frame))
+    msgtype, unpacker, extra, order = plan
+    end = len(frame) - 2
+    crc = frame[end] | frame[end + 1] << 8
+    if mavlink.x25crc(frame[1:end] + extra).crc != crc:
+        raise mavlink.MAVError(f"invalid MAVLink CRC in msgID {msgid}")
+    payload = frame[10:end]
+    missing = unpacker.size - len(payload)
+    if missing:
+        payload = payload + bytes(missing) if missing > 0 else payload[:unpacker.size]
+    fields = unpacker.unpack(payload)
+    msg = msgtype(*fields) if order is None else msgtype(*[fields[i] for i in order])
+    msgbuf = bytearray(frame)
+    msg._signed = False
+    msg._msgbuf = msgbuf
+    msg._payload = msgbuf[6:end]  # sic: pymavlink's own offset, kept so both paths agree
+    msg._crc = crc
+    msg._header = mavlink.MAVLink_header(msgid, frame[2], frame[3], frame[1], frame[4], frame[5], frame[6])
+    return msg
 
 
 class MavlinkLink:
     """One MAVLink connection; an async context manager that owns its socket or device.
 
-    `on_message(msg, time)` is called for every decoded message; `send(msg, system_id)`
-    packs one message as our GCS (system 255) and sends it towards that system (for udpin,
-    to the address its packets last came from).
+    `on_message(msg, time)` is called for every decoded message (those `decode` names for its
+    sender), `on_skipped(system, msgid, time)` for every other frame of a known id; `send(msg,
+    system_id)` packs one message as our GCS (system 255) and sends it towards that system (for
+    udpin, to the address its packets last came from).
     """
 
     def __init__(
@@ -168,11 +247,15 @@ class MavlinkLink:
         clock: ScaledClock,
         on_message: MessageHandler,
         frame_sink: FrameSink | None = None,
+        decode: DecodeSet | None = None,
+        on_skipped: SkippedHandler | None = None,
     ) -> None:
         self.address = parse_link_url(url)
         self.clock = clock
         self._on_message = on_message
+        self._on_skipped = on_skipped
         self._frame_sink = frame_sink
+        self.decode = decode if decode is not None else DecodeSet()
         self._tx = mavlink.MAVLink(None, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
         self._decoder = mavlink.MAVLink(None)
         self._pending: dict[Any, bytearray] = {}
@@ -180,7 +263,12 @@ class MavlinkLink:
         self._peer_of_system: dict[int, Any] = {}
         self.stats: dict[int, SystemStats] = {}
         self.parse_errors = 0
-        self._transport: asyncio.DatagramTransport | None = None
+        self.decoded = 0
+        """Frames decoded into messages (the others of known ids were skipped by header)."""
+        self.tx_dropped = 0
+        """UDP datagrams the kernel would not take (send buffer full): UDP's own loss."""
+        self._sock: socket.socket | None = None
+        self._rx_buffer = bytearray(UDP_DATAGRAM_BYTES)
         self._writer: asyncio.StreamWriter | None = None
         self._reader_task: asyncio.Task[None] | None = None
         self._serial: Any = None
@@ -196,8 +284,8 @@ class MavlinkLink:
     @property
     def local_port(self) -> int:
         """The bound port (useful with udpin://…:0)."""
-        if self._transport is not None:
-            return int(self._transport.get_extra_info("sockname")[1])
+        if self._sock is not None:
+            return int(self._sock.getsockname()[1])
         return self.address.port
 
     @property
@@ -211,24 +299,44 @@ class MavlinkLink:
         try:
             if a.scheme == "udpin":
                 sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                self._sock = sock
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER_BYTES)
                 sock.bind((a.host, a.port))
-                sock.setblocking(False)
-                self._transport, _ = await loop.create_datagram_endpoint(
-                    lambda: _DatagramProtocol(self._receive), sock=sock
-                )
             elif a.scheme == "udpout":
-                self._transport, _ = await loop.create_datagram_endpoint(
-                    lambda: _DatagramProtocol(self._receive), remote_addr=(a.host, a.port)
-                )
+                family, kind, proto, _, where = (await loop.getaddrinfo(a.host, a.port, type=socket.SOCK_DGRAM))[0]
+                sock = self._sock = socket.socket(family, kind, proto)
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, UDP_RECEIVE_BUFFER_BYTES)
+                sock.connect(where)
             elif a.scheme == "tcp":
                 self.status = "connecting"
                 self._reader_task = asyncio.create_task(self._keep_tcp(), name=f"mavlink-tcp {a.url}")
             else:
                 self._open_serial(loop)
+            if self._sock is not None:
+                self._sock.setblocking(False)
+                loop.add_reader(self._sock.fileno(), self._read_datagrams)
         except OSError as exc:
+            if self._sock is not None:
+                self._sock.close()
             raise LinkError(f"cannot open MAVLink connection {a.url}: {exc.strerror or exc}") from None
         return self
+
+    def _read_datagrams(self) -> None:
+        """Every datagram waiting on the socket (up to UDP_READS_PER_WAKE), into one reused
+        buffer: one readiness callback for a burst, no 256 KiB buffer per datagram."""
+        sock, buffer, receive = self._sock, self._rx_buffer, self._receive
+        assert sock is not None
+        view = memoryview(buffer)
+        for _ in range(UDP_READS_PER_WAKE):
+            try:
+                size, peer = sock.recvfrom_into(buffer)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                # ICMP port-unreachable from a peer that went away (udpout): the silence
+                # watchdog handles it.
+                return
+            receive(bytes(view[:size]), peer)
 
     def _open_serial(self, loop: asyncio.AbstractEventLoop) -> None:
         import serial  # pyserial, a pymavlink dependency; imported only for serial links
@@ -284,8 +392,10 @@ class MavlinkLink:
 
     async def __aexit__(self, *exc: object) -> None:
         self.closed = True
-        if self._transport is not None:
-            self._transport.close()
+        if self._sock is not None:
+            with contextlib.suppress(Exception):
+                asyncio.get_running_loop().remove_reader(self._sock.fileno())
+            self._sock.close()
         if self._reader_task is not None:
             self._reader_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -300,44 +410,62 @@ class MavlinkLink:
             self._serial.close()
 
     def _receive(self, data: bytes, peer: Any) -> None:
-        buf = self._pending.pop(peer, bytearray()) + data
+        if self._datagrams:
+            # A datagram carries whole frames: a leftover tail is a truncated or bogus frame,
+            # and keeping it would swallow the start of the next datagram.
+            if self._scan(data, peer) < len(data):
+                self.parse_errors += 1
+            return
+        pending = self._pending.pop(peer, None)
+        buf = data if pending is None else bytes(pending + data)
+        i = self._scan(buf, peer)
+        if i < len(buf):
+            self._pending[peer] = bytearray(buf[i:])
+
+    def _scan(self, buf: bytes, peer: Any) -> int:
+        """Accept every whole frame in `buf`; the index of the first byte not consumed (a frame
+        still incomplete), len(buf) when all were. Bytes between frames count as parse errors."""
         now = self.clock.now()
+        accept = self._accept
         i, n = 0, len(buf)
         while i < n:
-            start = _next_magic(buf, i)
+            start = i if buf[i] == MAVLINK2_MAGIC or buf[i] == MAVLINK1_MAGIC else _next_magic(buf, i)
             if start < 0:
                 self.parse_errors += 1
-                i = n
-                break
+                return n
             if start > i:
                 self.parse_errors += 1  # bytes between frames
             size = _frame_size(buf, start)
             if size is None or start + size > n:
-                i = start
-                break
-            if self._accept(bytes(buf[start:start + size]), peer, now):
+                return start
+            if accept(buf if size == n else buf[start:start + size], peer, now):
                 i = start + size
             else:  # a false start (a magic byte inside garbage): rescan just after it
                 self.parse_errors += 1
                 i = start + 1
-        if i < n:
-            if self._datagrams:
-                # A datagram carries whole frames: a leftover tail is a truncated or bogus frame,
-                # and keeping it would swallow the start of the next datagram.
-                self.parse_errors += 1
-            else:
-                self._pending[peer] = buf[i:]
+        return n
 
     def _accept(self, frame: bytes, peer: Any, now: float) -> bool:
-        """Count, log and route one whole frame; False when a known id fails its checksum."""
-        msgid, seq, system, component = _frame_header(frame)
+        """Count, log and route one whole frame; False when a known id fails its checksum.
+
+        Decoded only when the sender's subscriber reads the id (`self.decode`); the others
+        of known ids are checksummed, counted and logged all the same."""
+        if frame[0] == MAVLINK2_MAGIC:
+            msgid, seq, system, component = frame[7] | frame[8] << 8 | frame[9] << 16, frame[4], frame[5], frame[6]
+        else:
+            msgid, seq, system, component = frame[5], frame[2], frame[3], frame[4]
         if system == GCS_SYSTEM_ID:
             return True
+        known = msgid in KNOWN_IDS
         msg = None
-        if msgid in mavlink.mavlink_map:
-            try:
-                msg = self._decoder.decode(bytearray(frame))
-            except Exception:  # a corrupt frame must never stop the link
+        if known:
+            decode = self.decode
+            if msgid in decode.of_system.get(system, decode.default):
+                try:
+                    msg = decode_frame(self._decoder, frame, msgid)
+                except Exception:  # a corrupt frame must never stop the link
+                    return False
+            elif not frame_crc_ok(frame, msgid):
                 return False
         # Unknown ids cannot have their checksum checked (no CRC extra), but their sequence
         # numbers are the sender's like any other: without them every one would count as lost.
@@ -349,7 +477,12 @@ class MavlinkLink:
             self._frame_sink(system, "rx", frame, now)
         if msg is not None:
             self._peer_of_system[system] = peer
+            self.decoded += 1
             self._on_message(msg, now)
+        elif known:
+            self._peer_of_system[system] = peer
+            if self._on_skipped is not None:
+                self._on_skipped(system, msgid, now)
         return True
 
     def send(self, msg: Any, system_id: int | None = None) -> None:
@@ -363,13 +496,13 @@ class MavlinkLink:
         frame = msg.pack(self._tx)
         self._tx.seq = (self._tx.seq + 1) % 256
         targets = [system_id] if system_id is not None else (self.systems or [0])
-        if self.address.scheme == "udpin":
+        scheme = self.address.scheme
+        if scheme == "udpin":
             peers = {self._peer_of_system[s] for s in targets if s in self._peer_of_system}
             for peer in peers:
-                assert self._transport is not None
-                self._transport.sendto(frame, peer)
-        elif self._transport is not None:
-            self._transport.sendto(frame)
+                self._send_datagram(frame, peer)
+        elif scheme == "udpout":
+            self._send_datagram(frame, None)
         elif self._writer is not None:
             if not self._writer.transport.is_closing():
                 self._writer.write(frame)
@@ -378,12 +511,30 @@ class MavlinkLink:
                 self._serial.write(frame)
         now = self.clock.now()
         for system in targets:
-            if system and (system in self._peer_of_system or self.address.scheme != "udpin"):
-                stats = self.stats.setdefault(system, SystemStats())
+            if system and (system in self._peer_of_system or scheme != "udpin"):
+                stats = self.stats.get(system)
+                if stats is None:
+                    stats = self.stats[system] = SystemStats()
                 stats.tx_messages += 1
                 stats.tx_bytes += len(frame)
                 if self._frame_sink is not None:
                     self._frame_sink(system, "tx", frame, now)
+
+    def _send_datagram(self, frame: bytes, peer: Any) -> None:
+        """One datagram to `peer` (None: the connected udpout peer); a full send buffer drops
+        it (counted), a peer that went away (ICMP refused) is the silence watchdog's business."""
+        sock = self._sock
+        if sock is None:
+            return
+        try:
+            if peer is None:
+                sock.send(frame)
+            else:
+                sock.sendto(frame, peer)
+        except (BlockingIOError, InterruptedError):
+            self.tx_dropped += 1
+        except OSError:
+            pass
 
     def send_heartbeat(self) -> None:
         """Our GCS HEARTBEAT (type GCS, autopilot INVALID) to every peer of the link."""
@@ -402,9 +553,10 @@ NewSystemHandler = Callable[[int, Any], None]
 class MavlinkNetwork:
     """The links of one mission, routing by system id; sends our heartbeat at 1 Hz.
 
-    `subscribe(system_id, handler)` receives every message of that system; `on_new_system`
-    is called once per system id on its first autopilot HEARTBEAT (not from GCSs or from
-    components that are not autopilots).
+    `subscribe(system_id, handler, message_ids, on_frame)` receives the messages of that
+    system whose ids it names (all, when None), decoded, and the id and time of every other
+    frame of a known id; `on_new_system` is called once per system id on its first autopilot
+    HEARTBEAT (not from GCSs or from components that are not autopilots).
     """
 
     def __init__(
@@ -417,9 +569,13 @@ class MavlinkNetwork:
         if not urls:
             raise LinkUrlError("no connection URL given")
         self.clock = clock
-        self.links = [MavlinkLink(url, clock, self._route, frame_sink) for url in urls]
+        self.decode = DecodeSet(default=DISCOVERY_IDS)
+        """Shared by the links: what each system's subscriber reads, HEARTBEAT for the rest."""
+        self.links = [MavlinkLink(url, clock, self._route, frame_sink, self.decode, self._route_skipped)
+                      for url in urls]
         self._link_of_system: dict[int, MavlinkLink] = {}
         self._handlers: dict[int, MessageHandler] = {}
+        self._frame_handlers: dict[int, FrameHandler] = {}
         self._heartbeats: dict[int, Any] = {}
         self._on_new_system = on_new_system
         self._new_system = asyncio.Event()
@@ -476,8 +632,28 @@ class MavlinkNetwork:
         """System id → its first autopilot HEARTBEAT, for every vehicle heard so far."""
         return dict(self._heartbeats)
 
-    def subscribe(self, system_id: int, handler: MessageHandler) -> None:
+    def _route_skipped(self, system: int, msgid: int, now: float) -> None:
+        handler = self._frame_handlers.get(system)
+        if handler is not None:
+            handler(msgid, now)
+
+    def subscribe(self, system_id: int, handler: MessageHandler, message_ids: Iterable[int] | None = None,
+                  on_frame: FrameHandler | None = None) -> None:
+        """`handler` gets the system's messages of `message_ids` decoded (every known id when
+        None); `on_frame` the id and time of its other frames of known ids, undecoded. One
+        subscriber per system: a second replaces the first."""
         self._handlers[system_id] = handler
+        if on_frame is None:
+            self._frame_handlers.pop(system_id, None)
+        else:
+            self._frame_handlers[system_id] = on_frame
+        self.decode.of_system[system_id] = (
+            KNOWN_IDS if message_ids is None else DISCOVERY_IDS | {i for i in message_ids if i in KNOWN_IDS})
+
+    @property
+    def decoded(self) -> int:
+        """Frames decoded so far, over all links (`stats` counts every frame)."""
+        return sum(link.decoded for link in self.links)
 
     def send(self, system_id: int, msg: Any) -> None:
         """Send to one system over the link it was heard on (no-op before it was heard)."""
@@ -516,13 +692,13 @@ class MavlinkNetwork:
         return sum(link.parse_errors for link in self.links)
 
 
-def _next_magic(buf: bytearray, start: int) -> int:
+def _next_magic(buf: bytes | bytearray, start: int) -> int:
     """Index of the first MAVLink 1 or 2 start byte at or after `start`; -1 if none."""
     hits = [i for i in (buf.find(MAVLINK2_MAGIC, start), buf.find(MAVLINK1_MAGIC, start)) if i >= 0]
     return min(hits, default=-1)
 
 
-def _frame_size(buf: bytearray, start: int) -> int | None:
+def _frame_size(buf: bytes | bytearray, start: int) -> int | None:
     """Length of the frame starting at `start` from its header; None while the header is incomplete."""
     if buf[start] == MAVLINK2_MAGIC:
         if len(buf) - start < 3:
@@ -531,13 +707,6 @@ def _frame_size(buf: bytearray, start: int) -> int | None:
     if len(buf) - start < 2:
         return None
     return 6 + buf[start + 1] + 2
-
-
-def _frame_header(frame: bytes) -> tuple[int, int, int, int]:
-    """(message id, sequence, system id, component id) of one whole MAVLink 1 or 2 frame."""
-    if frame[0] == MAVLINK2_MAGIC:
-        return frame[7] | frame[8] << 8 | frame[9] << 16, frame[4], frame[5], frame[6]
-    return frame[5], frame[2], frame[3], frame[4]
 
 
 def gcs_heartbeat() -> Any:

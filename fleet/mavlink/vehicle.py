@@ -233,29 +233,43 @@ class MavlinkVehicle(Vehicle):
         """Requested and accepted streams: message id → (rate in Hz, requests sent)."""
         self._stream_watch: asyncio.Task[None] | None = None
         self._yaw_rad = 0.0
-        self._handlers: dict[str, Callable[[Any, float], None]] = {
-            "HEARTBEAT": self._on_heartbeat,
-            "GLOBAL_POSITION_INT": self._on_global_position,
-            "SYS_STATUS": self._on_sys_status,
-            "BATTERY_STATUS": self._on_battery,
-            "GPS_RAW_INT": self._on_gps,
-            "EXTENDED_SYS_STATE": self._on_extended_state,
-            "HOME_POSITION": self._on_home,
-            "EKF_STATUS_REPORT": self._on_ekf,
-            "STATUSTEXT": self._on_statustext,
-            "COMMAND_ACK": self._on_command_ack,
-            "PARAM_VALUE": self._on_param_value,
+        # Every message the vehicle (and through it the mission, preflight and the parameter
+        # protocol) reads; the link decodes these ids only and skips the rest by header.
+        self._handlers: dict[int, Callable[[Any, float], None]] = {
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._on_heartbeat,
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._on_global_position,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._on_sys_status,
+            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: self._on_battery,
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._on_gps,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._on_extended_state,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._on_home,
+            mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: self._on_ekf,
+            mavlink.MAVLINK_MSG_ID_STATUSTEXT: self._on_statustext,
+            mavlink.MAVLINK_MSG_ID_COMMAND_ACK: self._on_command_ack,
+            mavlink.MAVLINK_MSG_ID_PARAM_VALUE: self._on_param_value,
         }
-        network.subscribe(system_id, self._on_message)
+        network.subscribe(system_id, self._on_message, self.message_ids, self._on_frame)
+
+    @property
+    def message_ids(self) -> frozenset[int]:
+        """The MAVLink message ids this vehicle reads (decoded); others only count as heard."""
+        return frozenset(self._handlers)
 
     # --- telemetry -----------------------------------------------------------------------
 
     def _on_message(self, msg: Any, now: float) -> None:
+        msgid = msg._header.msgId  # get_msgId() without the call: this runs for every message
         self.state.last_heard_s = now
-        self._heard_s[msg.get_msgId()] = now
-        handler = self._handlers.get(msg.get_type())
+        self._heard_s[msgid] = now
+        handler = self._handlers.get(msgid)
         if handler is not None:
             handler(msg, now)
+
+    def _on_frame(self, msgid: int, now: float) -> None:
+        """A frame of an id we do not read: the vehicle is heard, and so is that stream
+        (`_watch_streams` requests a requested stream again only when it stops coming)."""
+        self.state.last_heard_s = now
+        self._heard_s[msgid] = now
 
     def _on_command_ack(self, msg: Any, now: float) -> None:
         if getattr(msg, "target_system", 0) not in (0, 255):

@@ -160,6 +160,8 @@ def cli_main(args: argparse.Namespace) -> int:
     last_port = base_port + (TCP_PORT_STRIDE if args.tcp else 1) * (count - 1)
     if last_port > 65535:
         raise OptionError(f"--base-port {base_port}: {count} mocks need ports up to {last_port}, past 65535")
+    if args.first_vehicle < 0:
+        raise OptionError(f"--first-vehicle: must be a vehicle index >= 0, got {args.first_vehicle}")
     if args.open_after and not args.tcp:
         raise OptionError("--open-after is for --tcp: a UDP mock has no port to open")
     if not (math.isfinite(args.open_after) and args.open_after >= 0.0):
@@ -180,6 +182,7 @@ def cli_main(args: argparse.Namespace) -> int:
         scenario, autopilot=args.autopilot, num_vehicles=count, base_port=base_port,
         gcs=gcs, clock=ScaledClock(args.speedup), faults=faults,
         tcp=args.tcp, open_after_s=args.open_after, ekf_startup_s=args.ekf_startup_s,
+        first_vehicle=args.first_vehicle,
     )
     try:
         asyncio.run(_serve(mocks, sys.stdout))

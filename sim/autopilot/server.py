@@ -188,13 +188,19 @@ class MockFleet:
         tcp: bool = False,
         open_after_s: float = 0.0,
         ekf_startup_s: float | None = None,
+        first_vehicle: int = 0,
     ) -> None:
         """`tcp`: serve ArduPilot SITL's TCP ports instead of sending UDP; `open_after_s`
         (clock seconds, TCP only): open them that late; `ekf_startup_s`: seconds from boot
-        until the estimator is ready (default: the personality's)."""
+        until the estimator is ready (default: the personality's); `first_vehicle`: these
+        mocks are the scenario's vehicles first_vehicle, first_vehicle + 1, … (their start
+        points), with system ids 1..K all the same: a fleet larger than MAVLink's 8-bit id
+        space runs as several such shards, each its own id space on its own ports."""
         count = scenario.num_uavs if num_vehicles is None else num_vehicles
         if not 1 <= count <= 250:
             raise ValueError(f"num_vehicles must be 1..250 (MAVLink system ids), got {count}")
+        if first_vehicle < 0:
+            raise ValueError(f"first_vehicle must be >= 0, got {first_vehicle}")
         self.tcp = tcp
         self.base_port = base_port
         if not (1 <= base_port and self.port_of(count - 1) <= 65535):
@@ -208,7 +214,7 @@ class MockFleet:
         for i in faults:
             if not 0 <= i < count:
                 raise ValueError(f"faults given for vehicle {i}, but there are vehicles 0..{count - 1}")
-        self.scenario = scenario if count <= scenario.num_uavs else _with_more_starts(scenario, count)
+        self.scenario = _starts_from(scenario, first_vehicle, count)
         self.personality = personality(autopilot)
         if ekf_startup_s is not None:
             self.personality = dataclasses.replace(self.personality, estimator_ready_s=ekf_startup_s)
@@ -362,6 +368,17 @@ def _same(link: UdpLink) -> UdpLink:
 def _bind_address_for(peer_host: str) -> str:
     """Loopback for a ground station on this machine, every interface for one elsewhere."""
     return "127.0.0.1" if peer_host.startswith("127.") or peer_host == "localhost" else "0.0.0.0"
+
+
+def _starts_from(scenario: Scenario, first: int, count: int) -> Scenario:
+    """The scenario with the start points of its vehicles first..first+count-1 (on the grid of
+    `_with_more_starts` past the ones it lists) as vehicles 0..count-1."""
+    total = first + count
+    wide = scenario if total <= scenario.num_uavs else _with_more_starts(scenario, total)
+    if first == 0:
+        return wide  # vehicle i is the scenario's vehicle i already
+    return dataclasses.replace(wide, uav_start_xy_m=wide.uav_start_xy_m[first:total],
+                               uav_start_heading_rad=wide.uav_start_heading_rad[first:total])
 
 
 def _with_more_starts(scenario: Scenario, count: int) -> Scenario:

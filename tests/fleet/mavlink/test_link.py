@@ -6,6 +6,7 @@ import asyncio
 import logging
 import socket
 import struct
+from typing import Any
 
 import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
@@ -255,3 +256,80 @@ async def test_reset_tcp_link_is_reported_once_without_a_traceback(caplog: pytes
     assert not any("socket.send() raised exception" in m for m in messages)
     lost = [m for m in messages if f"tcp://127.0.0.1:{port}" in m]
     assert len(lost) == 1 and "lost" in lost[0], messages
+
+
+async def test_ids_nobody_reads_are_counted_and_logged_but_not_decoded() -> None:
+    """issue 14: a subscriber names the ids it reads; ATTITUDE (which no one reads here) is
+    skipped by header yet counts in the sequence, the byte counts and the frame log, and its
+    subscriber hears that it came."""
+    frames: list[tuple[int, str, bytes]] = []
+    got: list[str] = []
+    heard: list[int] = []
+    async with MavlinkNetwork(["udpin://127.0.0.1:0"], ScaledClock(1.0),
+                              frame_sink=lambda s, d, f, t: frames.append((s, d, f))) as net:
+        peer = RawPeer(6, net.links[0].local_port)
+        net.subscribe(6, lambda m, t: got.append(m.get_type()), {mavlink.MAVLINK_MSG_ID_SYS_STATUS},
+                      on_frame=lambda msgid, t: heard.append(msgid))
+        for _ in range(5):
+            peer.heartbeat()
+            peer.send(mavlink.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+            peer.send(mavlink.MAVLink_sys_status_message(0, 0, 0, 500, 12000, -1, 80, 0, 0, 0, 0, 0, 0))
+        peer.mav.seq += 2  # two frames really lost
+        peer.heartbeat()
+        await asyncio.sleep(0.2)
+        stats = net.stats(6)
+        decoded = net.decoded
+    rx = [f for s, d, f in frames if d == "rx"]
+    assert stats["rx_messages"] == 16 and stats["rx_lost"] == 2
+    assert stats["rx_bytes"] == sum(len(f) for f in rx)
+    assert sum(1 for f in rx if f[7] == mavlink.MAVLINK_MSG_ID_ATTITUDE) == 5  # logged, every one
+    assert got == ["HEARTBEAT", "SYS_STATUS"] * 5 + ["HEARTBEAT"]  # HEARTBEAT: always, for discovery
+    assert heard == [mavlink.MAVLINK_MSG_ID_ATTITUDE] * 5
+    assert decoded == 11
+
+
+async def test_a_skipped_frame_with_a_bad_checksum_is_a_parse_error_not_a_message() -> None:
+    async with MavlinkNetwork(["udpin://127.0.0.1:0"], ScaledClock(1.0)) as net:
+        peer = RawPeer(8, net.links[0].local_port)
+        net.subscribe(8, lambda m, t: None, set())
+        good = mavlink.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0).pack(peer.mav)
+        bad = bytearray(good)
+        bad[12] ^= 0xFF  # one payload byte flipped: the CRC no longer matches
+        peer.sock.sendto(bytes(bad), peer.dest)
+        peer.sock.sendto(good, peer.dest)
+        await asyncio.sleep(0.2)
+        assert net.stats(8)["rx_messages"] == 1
+        assert net.parse_errors >= 1 and net.decoded == 0
+
+
+def simple_messages() -> list[Any]:
+    """Messages without arrays or strings (decode_frame's short path), with zero trailing
+    fields that MAVLink 2 trims from the wire, and extension fields (GPS_RAW_INT)."""
+    return [
+        mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, 129, 393216, 4, 3),
+        mavlink.MAVLink_global_position_int_message(1234, 378600000, 1125900000, 790000, 10000, -150, 20, 0, 0),
+        mavlink.MAVLink_global_position_int_message(0, 0, 0, 0, 0, 0, 0, 0, 0),
+        mavlink.MAVLink_sys_status_message(1, 2, 3, 500, 12000, -1, 80, 0, 0, 0, 0, 0, 0),
+        mavlink.MAVLink_gps_raw_int_message(5, 3, 378600000, 1125900000, 790000, 90, 100, 10, 9000, 11,
+                                            800000, 100, 200, 30, 40, 0),
+        mavlink.MAVLink_extended_sys_state_message(0, 2),
+        mavlink.MAVLink_command_ack_message(400, 0, 0, 0, 255, 190),
+        mavlink.MAVLink_ekf_status_report_message(0x3FF, 0.1, 0.2, 0.3, 0.4, 0.5, 0.0),
+    ]
+
+
+@pytest.mark.parametrize("msg", simple_messages(), ids=lambda m: m.get_type())
+def test_short_decode_path_gives_what_pymavlink_gives(msg: Any) -> None:
+    from fleet.mavlink.link import decode_frame
+
+    frame = bytes(msg.pack(mavlink.MAVLink(None, srcSystem=3, srcComponent=1)))
+    ours = decode_frame(mavlink.MAVLink(None), frame, msg.get_msgId())
+    theirs = mavlink.MAVLink(None).decode(bytearray(frame))
+    assert type(ours) is type(theirs) and ours.to_dict() == theirs.to_dict()
+    for getter in ("get_msgId", "get_srcSystem", "get_srcComponent", "get_seq", "get_type", "get_crc",
+                   "get_msgbuf", "get_payload", "get_signed"):
+        assert getattr(ours, getter)() == getattr(theirs, getter)(), getter
+    corrupt = bytearray(frame)
+    corrupt[-1] ^= 0x01
+    with pytest.raises(mavlink.MAVError):
+        decode_frame(mavlink.MAVLink(None), bytes(corrupt), msg.get_msgId())

@@ -255,3 +255,21 @@ async def test_firmware_limits_are_read_by_the_dialects_names_in_si_units() -> N
         limits, missing = await read_firmware_limits(vehicle)
     assert limits == pytest.approx({"WPNAV_SPEED": 10.0, "WPNAV_ACCEL": 2.5, "RTL_ALT": 15.0})
     assert set(missing) == set(ArduPilot.LIMIT_PARAMS) - set(limits)
+
+
+async def test_vehicle_decodes_what_it_reads_and_hears_the_rest() -> None:
+    """issue 14: the vehicle names its ids to the link; a requested stream it does not read
+    (ATTITUDE) is not decoded but still counts as heard, for the silence watchdog and for
+    `_watch_streams`."""
+    async with vehicle_and_peer(lambda peer, msg: None) as (vehicle, peer, _):
+        assert mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT in vehicle.message_ids
+        assert mavlink.MAVLINK_MSG_ID_ATTITUDE not in vehicle.message_ids
+        before = vehicle.network.decoded
+        peer.send(mavlink.MAVLink_attitude_message(1, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0))
+        await asyncio.sleep(0.2)
+        assert vehicle.network.decoded == before
+        heard = vehicle._heard_s[mavlink.MAVLINK_MSG_ID_ATTITUDE]
+        assert vehicle.state.last_heard_s == heard > 0.0
+        peer.send(mavlink.MAVLink_global_position_int_message(0, 378600000, 1125900000, 790000, 10000, 100, 0, 0, 0))
+        await asyncio.sleep(0.2)
+        assert vehicle.network.decoded == before + 1 and vehicle.state.relative_altitude_m == pytest.approx(10.0)

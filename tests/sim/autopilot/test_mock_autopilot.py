@@ -932,6 +932,21 @@ def test_one_process_serves_twenty_vehicles(benchmark: Scenario) -> None:
         assert stations[18].wait("HEARTBEAT").base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
 
 
+def test_a_shard_of_mocks_is_the_fleets_vehicles_from_first_vehicle_on_with_ids_from_one(benchmark: Scenario) -> None:
+    """issue 14: a fleet past MAVLink's 8-bit ids runs as shards; shard vehicles 2..4 of a
+    five-vehicle fleet stand where the whole fleet's 2..4 stand, with system ids 1..3."""
+    whole = MockFleet(benchmark, num_vehicles=5)
+    shard = MockFleet(benchmark, num_vehicles=3, first_vehicle=2)
+    assert [v.system_id for v in shard.vehicles] == [1, 2, 3]
+    for mine, theirs in zip(shard.vehicles, whole.vehicles[2:]):
+        assert mine.snapshot()["position_ned_m"] == theirs.snapshot()["position_ned_m"]
+        assert (mine.home_lat_deg, mine.home_lon_deg) == (theirs.home_lat_deg, theirs.home_lon_deg)
+    assert (shard.vehicles[0].home_lat_deg, shard.vehicles[0].home_lon_deg) != (
+        whole.vehicles[0].home_lat_deg, whole.vehicles[0].home_lon_deg)
+    with pytest.raises(ValueError, match="first_vehicle"):
+        MockFleet(benchmark, num_vehicles=3, first_vehicle=-1)
+
+
 # ---------------------------------------------------------------------------------- fuzz
 
 

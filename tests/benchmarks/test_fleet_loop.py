@@ -1,0 +1,73 @@
+"""benchmarks/fleet_loop.py's own logic: shards past MAVLink's 8-bit system ids, the joined
+fleet over them, and the attribution of profiled CPU to stages."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from benchmarks.fleet_loop import JoinedFleet, plan_shards, scenario_with, shard_sink, stage_times
+from fleet.cli.fly import free_base_port
+from fleet.mavlink.geo import FieldFrame
+from fleet.mavlink.link import udpin_urls
+from fleet.mavlink.vehicle import MavlinkFleet
+from sim.autopilot import MockFleet, ScaledClock
+from sim.scenario import Scenario
+
+
+def test_three_hundred_vehicles_are_three_id_spaces_on_consecutive_ports() -> None:
+    shards = plan_shards(300, 100, 20000)
+    assert [(s.first, s.count, s.base_port) for s in shards] == [(0, 100, 20000), (100, 100, 20100),
+                                                                 (200, 100, 20200)]
+    assert [s.global_id(1) for s in shards] == [1, 101, 201]
+    assert [(s.first, s.count) for s in plan_shards(7, 3, 1000)] == [(0, 3), (3, 3), (6, 1)]
+    with pytest.raises(ValueError, match="250"):
+        plan_shards(300, 300, 20000)
+
+
+async def test_joined_fleet_finds_every_shards_vehicles_under_fleet_wide_ids(benchmark: Scenario) -> None:
+    """Two shards of two mocks each (ids 1..2 in both) flown as one fleet of ids 1..4: the
+    fourth is shard two's system 2, standing at the fleet's fourth start point."""
+    clock = ScaledClock(4.0)
+    shards = plan_shards(4, 2, free_base_port(4))
+    frame = FieldFrame(benchmark.origin)
+    logged: list[int] = []
+    mocks = [MockFleet(benchmark, num_vehicles=s.count, first_vehicle=s.first, base_port=s.base_port, clock=clock)
+             for s in shards]
+    fleets = [(s, MavlinkFleet(udpin_urls("127.0.0.1", s.base_port, s.count), frame, clock,
+                               frame_sink=shard_sink(lambda sid, d, raw, t: logged.append(sid), s))) for s in shards]
+    async with mocks[0], mocks[1], JoinedFleet(fleets) as fleet:  # type: ignore[arg-type]
+        vehicles = await fleet.discover({k: f"uav{k - 1}" for k in range(1, 5)}, 10.0)
+        assert sorted(vehicles) == [1, 2, 3, 4] and vehicles[4].system_id == 4
+        fourth = vehicles[4]
+        for _ in range(100):
+            if fourth.state.has_position:
+                break
+            await asyncio.sleep(0.05)
+        start = scenario_with(benchmark, 4, 1).uav_start_xy_m[3]  # the mission's own start point for uav3
+        assert fourth.state.xy_m == pytest.approx(tuple(start), abs=0.5)
+        assert fleet.link_stats(4)["rx_messages"] > 0
+    assert {1, 2, 3, 4} <= set(logged)
+
+
+def test_library_time_goes_to_the_stage_that_called_it() -> None:
+    """pymavlink's decode under our frame parser is frame parsing; a builtin under the socket
+    reader is socket reads; a function nobody staged, with no caller, is asyncio/other."""
+    link = ("/x/fleet/mavlink/link.py", 1, "decode_frame")
+    reader = ("/x/fleet/mavlink/link.py", 2, "_read_datagrams")
+    decode = ("/venv/pymavlink/dialects/v20/ardupilotmega.py", 3, "decode")
+    recv = ("~", 0, "<method 'recvfrom_into' of '_socket.socket' objects>")
+    orphan = ("/venv/something.py", 4, "f")
+    stats = {
+        link: (10, 10, 0.2, 1.0, {}),
+        decode: (10, 10, 0.8, 0.8, {link: (10, 10, 0.8, 0.8)}),
+        reader: (5, 5, 0.1, 0.4, {}),
+        recv: (5, 5, 0.3, 0.3, {reader: (5, 5, 0.3, 0.3)}),
+        orphan: (1, 1, 0.05, 0.05, {}),
+    }
+    times = stage_times(stats)
+    assert times["frame parsing"] == pytest.approx(1.0)
+    assert times["socket reads"] == pytest.approx(0.4)
+    assert times["asyncio/other"] == pytest.approx(0.05)
+    assert sum(times.values()) == pytest.approx(1.45)
