@@ -10,6 +10,7 @@ know. Both calls are deterministic: evaluation and flight never sample.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
 import torch
@@ -31,6 +32,13 @@ class Policy(Protocol):
     def act_agent(self, agent: int, obs: torch.Tensor, remaining_bits: torch.Tensor) -> torch.Tensor:
         """Action of one agent `agent` from its own observation [5+3N] and remaining [N] → [2].
 
-        The fleet calls this from one loop per vehicle; it must equal row `agent` of `act`
-        for the same inputs.
+        It must equal row `agent` of `act` for the same inputs.
+        """
+
+    def act_agents(self, agents: Sequence[int], obs: torch.Tensor, remaining_bits: torch.Tensor) -> torch.Tensor:
+        """Actions of the distinct agents `agents` [M], each from its own observation (obs
+        [M, 5+3N], row i that of agents[i]) and the one ledger remaining [N] → [M, 2].
+
+        The fleet's mission loop calls this once per phase group of vehicles; row i must
+        equal `act_agent(agents[i], obs[i], remaining_bits)`.
         """

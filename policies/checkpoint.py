@@ -23,6 +23,7 @@ import hashlib
 import json
 import subprocess
 import sys
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -196,6 +197,23 @@ class LearnedPolicy(Policy):
         device = self.actors.trunk.fc1.weight.device
         return self.actors.deterministic_agent(agent, obs.to(device, torch.float32)).to(obs.device)
 
+    @torch.no_grad()
+    def act_agents(self, agents: Sequence[int], obs: torch.Tensor, remaining_bits: torch.Tensor) -> torch.Tensor:
+        """tanh μ_k(o_k) for each of `agents`, obs [M, D] → [M, 2]: every layer one batched
+        matmul over the members' own weights (a view where the agents are consecutive, as
+        the mission's phase groups are; gathered otherwise)."""
+        ks = [int(k) for k in agents]
+        if len(ks) == 1:  # one vehicle's group: exactly its act_agent
+            return self.act_agent(ks[0], obs[0], remaining_bits)[None, :]
+        device = self.actors.trunk.fc1.weight.device
+        consecutive = ks == list(range(ks[0], ks[0] + len(ks)))
+        rows: slice | torch.Tensor = slice(ks[0], ks[0] + len(ks)) if consecutive else torch.as_tensor(ks, device=device)
+        head = self.actors.mean if isinstance(self.actors, GaussianActors) else self.actors.head
+        x = obs.to(device, torch.float32)[:, None, :]
+        for layer in (self.actors.trunk.fc1, self.actors.trunk.fc2):
+            x = torch.relu(torch.baddbmm(layer.bias[rows], x, layer.weight[rows]))
+        return torch.tanh(torch.baddbmm(head.bias[rows], x, head.weight[rows]))[:, 0, :].to(obs.device)
+
 
 def file_sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
@@ -289,7 +307,8 @@ def ship_run(run_dir: str | Path, name: str | None = None) -> Path:
     for a run trained on dynamics other than the ideal (what `--policy default` looks for)."""
     run = Path(run_dir)
     summary = json.loads((run / "summary.json").read_text())
-    dynamics = recorded_dynamics(read_checkpoint(run / "best.pt"))
+    payload = read_checkpoint(run / "best.pt")
+    dynamics = recorded_dynamics(payload)
     suffix = "" if dynamics.is_ideal else f"-{dynamics.model}"
     name = name or f"{summary['algorithm']}-{summary['scenario']}{suffix}"
     destination = export_actor(run / "best.pt", PRETRAINED_DIR / f"{name}.pt")
@@ -300,6 +319,7 @@ def ship_run(run_dir: str | Path, name: str | None = None) -> Path:
         "preset": summary["preset"],
         "seed": summary["seed"],
         "dynamics": dynamics.model,
+        "dynamics_spread": float(payload["config"].get("dynamics_spread", 0.0)),
         "completion_steps": best.get("completion_steps") or None,
         "collection_rate": best.get("collection_rate"),
         "best_at_episode": best.get("episode"),

@@ -1,6 +1,8 @@
-"""One vehicle's policy tick as computation, no I/O: telemetry in, safe velocity setpoint out.
+"""The fleet's policy ticks as computation, no I/O: telemetry in, safe velocity setpoints out.
 
-The mission loop (`fleet.mission.manager`) measures, calls `VehicleController.decide` and sends.
+The mission loop (`fleet.mission.manager`) measures, calls `FleetController.decide` for a
+phase group of vehicles at once (one observation array, one policy call, one kinematics
+step and one shield pass for all of them) and sends.
 
 Commanded versus measured speed and heading: the action increments the *commanded* speed
 and heading (the integrator state of Sec. 3.2.2, as the env does), and the observation
@@ -10,19 +12,21 @@ the policy see a different vehicle than the one it was trained on; the position 
 autopilot leaves is what closes the loop. When the shield changes a setpoint, the commanded
 speed and heading become those of the safe setpoint, just as the env's safety controller
 zeroes the speed on a boundary hit. Energy and collection, by contrast, are scored from the
-measured speed and position (`fleet.mission.scoring`).
+measured speed and position (`fleet.mission.scoring`), and D_kn, the observation's third
+block, is the ledger's own (`MissionLedger.collected_kn`).
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
 from fleet.mavlink.geo import FieldFrame
-from fleet.mission.shield import PeerPrediction, ShieldConfig, shield_setpoint
+from fleet.mission.shield import PeerPrediction, ShieldConfig, shield_setpoints
 from fleet.records.records import ShieldAction
 from policies.base import Policy
 from sim.kinematics import advance
@@ -36,93 +40,104 @@ MAX_CLIMB_MPS = 1.0
 
 
 @dataclass(frozen=True)
-class Decision:
-    observation: tuple[float, ...]
-    action: tuple[float, float]
-    heading_rad: float
-    """Field heading of the safe setpoint: the commanded θ, or that of the shield's setpoint."""
-    setpoint_ned_mps: tuple[float, float, float]
-    shield: ShieldAction | None
-    safety_flag: bool
+class Decisions:
+    """One decision for each of M vehicles (row i: `agents[i]`), not yet committed."""
+
+    agents: np.ndarray
+    """[M] UAV indices k."""
+    observation: np.ndarray
+    """[M, 5 + 3N] o_k as fed to the policy."""
+    action: np.ndarray
+    """[M, 2] (a_v, a_θ), clipped to [-1, 1]."""
+    speed_mps: np.ndarray
+    """[M] the commanded v after this tick: the policy's, or that of the shield's setpoint."""
+    heading_rad: np.ndarray
+    """[M] field heading of the safe setpoint: the commanded θ, or that of the shield's setpoint."""
+    setpoint_ned_mps: list[tuple[float, float, float]]
+    shield: list[ShieldAction | None]
+    safety_flag: np.ndarray
+    """[M] bool, C_k for the next observation."""
 
 
-class VehicleController:
-    """The policy-side state of one UAV: commanded speed v, heading θ, flag C_k, and D_kn."""
+class FleetController:
+    """The policy-side state of every UAV, as arrays over k: commanded speed v, heading θ and
+    the flag C_k."""
 
-    def __init__(self, k: int, scenario: Scenario, policy: Policy, frame: FieldFrame, shield: ShieldConfig) -> None:
-        self.k = k
+    def __init__(self, scenario: Scenario, policy: Policy, frame: FieldFrame, shield: ShieldConfig) -> None:
         self.scenario = scenario
         self.policy = policy
         self.frame = frame
         self.shield = shield
-        self.speed_mps = 0.0
-        self.heading_rad = float(scenario.uav_start_heading_rad[k])
-        self.safety_flag = False
-        self.collected_kn_bits = np.zeros(scenario.num_sensors, dtype=np.float64)
+        self.speed_mps = np.zeros(scenario.num_uavs, dtype=np.float64)
+        self.heading_rad = np.asarray(scenario.uav_start_heading_rad, dtype=np.float64).copy()
+        self.safety_flag = np.zeros(scenario.num_uavs, dtype=bool)
         self._sensor_xy = np.asarray(scenario.sensor_xy_m, dtype=np.float64)
         self._volume = np.asarray(scenario.sensor_volume_bits, dtype=np.float64)
-        self._pending = (self.speed_mps, self.heading_rad)
 
-    def observation(self, xy_m: tuple[float, float]) -> np.ndarray:
-        """o_k of Eq. 13, normalised, from the measured position and the commanded v, θ."""
+    def observation(self, agents: np.ndarray, xy_m: np.ndarray, collected_kn_bits: np.ndarray) -> np.ndarray:
+        """o_k of Eq. 13, normalised, [M, 5 + 3N]: from the measured positions [M, 2], the
+        commanded v, θ and the flag of `agents` [M], and their D_kn [M, N]."""
         s = self.scenario
         return observe(
-            np.asarray([xy_m], dtype=np.float64), np.asarray([self.speed_mps]), np.asarray([self.heading_rad]),
-            np.asarray([self.safety_flag]), self.collected_kn_bits[None, :], self._sensor_xy, self._volume,
+            np.asarray(xy_m, dtype=np.float64).reshape(-1, 2), self.speed_mps[agents], self.heading_rad[agents],
+            self.safety_flag[agents], collected_kn_bits, self._sensor_xy, self._volume,
             s.field_size_m, s.flight.max_speed_mps,
-        )[0]
+        )
 
     def decide(
         self,
-        xy_m: tuple[float, float],
-        relative_altitude_m: float,
+        agents: np.ndarray,
+        xy_m: np.ndarray,
+        relative_altitude_m: Sequence[float],
         remaining_bits: np.ndarray,
+        collected_kn_bits: np.ndarray,
         peers: PeerPrediction,
-        position_age_s: float = 0.0,
-    ) -> Decision:
-        """Observation → deterministic action → (v, θ) via `sim.kinematics` → shield → NED.
+        own_rows: np.ndarray | None = None,
+        position_age_s: np.ndarray | float = 0.0,
+    ) -> Decisions:
+        """Observations → deterministic actions (one policy call) → (v, θ) via `sim.kinematics`
+        → shield → NED, for the distinct vehicles `agents` [M] at measured xy [M, 2].
 
-        `peers` are where the others may be now; `position_age_s` is how old `xy_m` is.
+        `peers` are where all vehicles may be now, `own_rows` [M] each one's own row there
+        (−1: none; left out of its peers); `position_age_s` [M] how old `xy_m` is.
 
-        Does not commit: call `commit(decision)` once the setpoint is actually sent.
+        Does not commit: call `commit(decisions)` once the setpoints are actually sent.
         """
         s = self.scenario
-        obs = self.observation(xy_m)
-        raw = self.policy.act_agent(
-            self.k, torch.as_tensor(obs, dtype=torch.float32), torch.as_tensor(remaining_bits, dtype=torch.float32)
-        )
-        action = np.clip(np.asarray(torch.as_tensor(raw).detach().cpu(), dtype=np.float64).reshape(2), -1.0, 1.0)
-        if not np.isfinite(action).all():
-            raise ValueError(f"policy {getattr(self.policy, 'name', '?')} gave a non-finite action {action} for uav{self.k}")
-        _, speed, heading, left = advance(
-            np.asarray([xy_m], dtype=np.float64), np.asarray([self.speed_mps]), np.asarray([self.heading_rad]),
-            action[None, :], s.flight, s.step_s, s.field_size_m,
-        )
-        v, theta = float(speed[0]), float(heading[0])
-        desired = np.array([v * math.cos(theta), v * math.sin(theta)])
-        result = shield_setpoint(np.asarray(xy_m), desired, peers.xy_m, peers.velocity_mps, bool(left[0]), self.shield,
-                                 position_age_s, peers.to_xy_m, peers.radius_m)
-        vx, vy = result.velocity_xy_mps
-        v_north, v_east = self.frame.field_velocity_to_ned(vx, vy)
-        v_down = altitude_hold_down_mps(relative_altitude_m, s.radio.altitude_m)
-        self._pending = (v, theta) if result.intervention is None else _speed_heading(vx, vy, theta)
-        return Decision(
-            observation=tuple(float(o) for o in obs),
-            action=(float(action[0]), float(action[1])),
-            heading_rad=self._pending[1],
-            setpoint_ned_mps=(v_north, v_east, v_down),
-            shield=result.intervention,
-            safety_flag=result.safety_flag,
-        )
+        ks = np.asarray(agents, dtype=np.int64).reshape(-1)
+        xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+        obs = self.observation(ks, xy, collected_kn_bits)
+        # float32 as the networks take it; rounded by numpy (the same rounding), which is cheaper than torch's conversion.
+        raw = self.policy.act_agents(ks.tolist(), torch.from_numpy(obs.astype(np.float32)),
+                                     torch.from_numpy(np.asarray(remaining_bits, dtype=np.float32)))
+        action = np.clip(torch.as_tensor(raw).detach().cpu().numpy().astype(np.float64).reshape(len(ks), 2), -1.0, 1.0)
+        bad = ~np.isfinite(action).all(-1)
+        if bad.any():
+            i = int(bad.argmax())
+            raise ValueError(f"policy {getattr(self.policy, 'name', '?')} gave a non-finite action {action[i]} "
+                             f"for uav{int(ks[i])}")
+        _, speed, heading, left = advance(xy, self.speed_mps[ks], self.heading_rad[ks], action, s.flight, s.step_s,
+                                          s.field_size_m)
+        # cos and sin per vehicle from `math`, as for one vehicle alone (numpy's may differ in the last bit).
+        theta = heading.tolist()
+        desired = np.stack([speed * np.array([math.cos(t) for t in theta]), speed * np.array([math.sin(t) for t in theta])], -1)
+        result = shield_setpoints(xy, desired, peers, own_rows, left, self.shield, position_age_s)
+        new_speed, new_heading = speed.copy(), heading.copy()
+        setpoints = []
+        for i, ((vx, vy), changed, altitude) in enumerate(zip(result.velocity_xy_mps.tolist(), result.intervention,
+                                                             relative_altitude_m, strict=True)):
+            if changed is not None:
+                new_speed[i], new_heading[i] = _speed_heading(vx, vy, float(heading[i]))
+            v_north, v_east = self.frame.field_velocity_to_ned(vx, vy)
+            setpoints.append((v_north, v_east, altitude_hold_down_mps(altitude, s.radio.altitude_m)))
+        return Decisions(ks, obs, action, new_speed, new_heading, setpoints, result.intervention, result.safety_flag)
 
-    def commit(self, decision: Decision) -> None:
-        """The decision was sent: advance v, θ and C_k for the next tick."""
-        self.speed_mps, self.heading_rad = self._pending
-        self.safety_flag = decision.safety_flag
-
-    def add_collected(self, step_bits: tuple[float, ...]) -> None:
-        """D_kn += ΔD_kn from this tick's scoring (what the next observation carries)."""
-        self.collected_kn_bits += np.asarray(step_bits, dtype=np.float64)
+    def commit(self, decisions: Decisions) -> None:
+        """The decisions were sent: advance v, θ and C_k of their vehicles for the next tick."""
+        ks = decisions.agents
+        self.speed_mps[ks] = decisions.speed_mps
+        self.heading_rad[ks] = decisions.heading_rad
+        self.safety_flag[ks] = decisions.safety_flag
 
 
 def _speed_heading(vx: float, vy: float, fallback_heading: float) -> tuple[float, float]:

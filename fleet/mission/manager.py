@@ -1,4 +1,4 @@
-"""The mission: discover, preflight, arm, take off, one 10 Hz policy loop per vehicle, land.
+"""The mission: discover, preflight, arm, take off, 10 Hz policy loops over phase groups of vehicles, land.
 
     async with MavlinkFleet(urls, frame, clock) as fleet:
         result = await Mission(scenario, policy, fleet, clock, MissionConfig()).run()
@@ -11,11 +11,16 @@
 3. Set each autopilot's horizontal speed limit to the scenario's v_max (`_set_speed_limits`;
    restored once landed, `MissionConfig.set_speed_limits`), arm, take off to H, enter
    offboard (PX4) / GUIDED (ArduPilot), hover until all are ready.
-4. One asyncio task per vehicle on absolute deadlines t0 + phase_k + s·δt: score the tick
-   from the measured position and speed (`fleet.mission.scoring`), then observation → action →
-   shield → SET_POSITION_TARGET_LOCAL_NED (`fleet.mission.controller`). A monitor task at the end of
-   each slot snapshots the ledger, marks silent vehicles lost and ends the mission when the
-   data is in, at T_max, on low energy, on abort or on Ctrl-C.
+4. The vehicles, in order of k, form G = min(K, MAX_PHASE_GROUPS) phase groups of consecutive
+   k; one asyncio task per group ticks on absolute deadlines t0 + phase_g + s·δt. A group's
+   tick checks each member (lost, operator override, autopilot mode, stalled, frozen), scores
+   every member's tick from its measured position and speed (`fleet.mission.scoring`, in order
+   of k), then makes one batched decision for the members that fly the policy: their
+   observations as one array, one policy call, one kinematics step, one shield pass against
+   the peer snapshot (`fleet.mission.controller`), and sends each its
+   SET_POSITION_TARGET_LOCAL_NED. With K ≤ MAX_PHASE_GROUPS every vehicle is its own group.
+   A monitor task at the end of each slot snapshots the ledger, marks silent vehicles lost
+   and ends the mission when the data is in, at T_max, on low energy, on abort or on Ctrl-C.
 5. Return (RTL, or land in place) and wait for the landing; summarise from the records, which
    `fleet.mission.recorder` has handed to the log and MQTT as they happened.
 
@@ -31,8 +36,11 @@ vehicle climbs (a refused repeat of an effect already achieved is success), a ve
 disarmed on the ground is armed again; PX4 is put in hold first where it cannot arm, and
 its take-off target is computed from the home it sets at arming.
 
-The vehicles' loops are phase-shifted across the slot (LOOP_PHASE_SPREAD) so that K loops do
-not all wake at the same instant; every loop still ticks at exactly δt.
+The groups' loops are phase-shifted across the slot (LOOP_PHASE_SPREAD: group g, whose first
+vehicle is k, at 0.8 δt · k / K) so that they do not all wake at the same instant; every loop
+still ticks at exactly δt. The fallbacks above are per vehicle; 'stalled' and 'stale' come
+from the group's timing (its tick started late, its one decision overran), so they apply to
+all the group's members that tick.
 """
 
 from __future__ import annotations
@@ -40,6 +48,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import itertools
 import math
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
@@ -50,7 +59,7 @@ import numpy as np
 from fleet.mavlink.geo import FieldFrame
 from fleet.mavlink.vehicle import CommandError, Fleet, ParamValue, Vehicle, read_firmware_limits
 from fleet.mission.config import MissionConfig
-from fleet.mission.controller import Decision, VehicleController, altitude_hold_down_mps
+from fleet.mission.controller import Decisions, FleetController, altitude_hold_down_mps
 from fleet.mission.preflight import PreflightError, preflight_failures
 from fleet.mission.recorder import Recorder
 from fleet.mission.scoring import MissionLedger, TickScore
@@ -73,8 +82,16 @@ T = TypeVar("T")
 HOVER_SPEED_MPS = 0.3
 """Below this the nose keeps its last yaw rather than following a near-zero velocity."""
 LOOP_PHASE_SPREAD = 0.8
-"""Vehicle k's loop ticks at phase 0.8 δt · k / K within each slot, so K loops share the slot
-instead of all waking at once; the monitor snapshots the ledger after all of them."""
+"""A phase group whose first vehicle is k ticks at phase 0.8 δt · k / K within each slot, so
+the groups share the slot instead of all waking at once; the monitor snapshots the ledger
+after all of them."""
+MAX_PHASE_GROUPS = 10
+"""At most this many phase groups, whatever K. Each group's tick has a fixed cost (one policy
+call, one shield and kinematics pass, the torch conversions: a few hundred µs) paid 10 times a
+second, and holds the event loop for its members' share of the work; ten groups keep the first
+under 3 % of a core, and leave 8 ms between two groups' deadlines, several times the ≈ 3 ms
+a group of 30 (300 vehicles) takes. Every shipped scenario (K ≤ 6) stays one vehicle a group,
+ticking as a loop per vehicle did."""
 MONITOR_PHASE = 0.9
 PEER_SNAPSHOT_S = 0.01
 """Oldest peer snapshot the shield uses (mission seconds): a 0.1 m error at 10 m/s, well
@@ -101,7 +118,6 @@ class _Slot:
 
     k: int
     vehicle: Vehicle
-    controller: VehicleController
     lost: bool = False
     override: str | None = None
     """An operator command (hold, land, rtl) that took the vehicle out of the policy loop."""
@@ -153,6 +169,7 @@ class Mission:
             brake_accel_mps2=scenario.flight.max_accel_mps2, geofence_margin_m=config.geofence_margin_m,
         )
         self.slots: list[_Slot] = []
+        self.controller = FleetController(scenario, policy, self.frame, self.shield)
         self._snapshot: tuple[float, PeerPrediction, dict[int, int]] | None = None
         self._stop = asyncio.Event()
         self._stop_reason: tuple[str, str] | None = None
@@ -198,11 +215,11 @@ class Mission:
         for sid, vehicle in vehicles.items():
             k = self.system_ids[sid]
             heading = float(self.scenario.uav_start_heading_rad[k])
-            self.slots.append(_Slot(k, vehicle, VehicleController(k, self.scenario, self.policy, self.frame, self.shield),
-                                    last_yaw_rad=self.frame.heading_to_yaw_rad(heading)))
+            self.slots.append(_Slot(k, vehicle, last_yaw_rad=self.frame.heading_to_yaw_rad(heading)))
             self.recorder.event("connected", f"system id {sid}, {vehicle.autopilot.name}", k)
             self.recorder.status(k, "online")
         self.slots.sort(key=lambda slot: slot.k)
+        self.controller = FleetController(self.scenario, self.policy, self.frame, self.shield)
         self._warm_up_policy()
         command_task = asyncio.create_task(self._serve_commands(), name="mqtt-commands")
         try:
@@ -300,13 +317,14 @@ class Mission:
         await asyncio.gather(*(one(slots[k], values) for k, values in saved.items()))
 
     def _warm_up_policy(self) -> None:
-        """One throw-away action per UAV before take-off: a network's first call is many times
-        slower than the rest, and the first ticks must not overrun."""
+        """One throw-away decision per phase group before take-off: a network's first call is
+        many times slower than the rest, and the first ticks must not overrun."""
         remaining = np.asarray(self.scenario.sensor_volume_bits, dtype=np.float64)
         nobody = PeerPrediction(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
-        for slot in self.slots:
-            slot.controller.decide(tuple(self.scenario.uav_start_xy_m[slot.k]), self.scenario.radio.altitude_m,
-                                   remaining, nobody)
+        for group in self._groups():
+            ks = np.array([slot.k for slot in group])
+            self.controller.decide(ks, self.scenario.uav_start_xy_m[ks], [self.scenario.radio.altitude_m] * len(ks),
+                                   remaining, np.zeros((len(ks), self.scenario.num_sensors)), nobody)
         self.policy.reset()
 
     async def _preflight(self) -> None:
@@ -497,39 +515,52 @@ class Mission:
         step_s = self.scenario.step_s
         t0 = self.clock.now() + step_s
         self.recorder.event("mission", f"policy loop started ({self.policy.name}), δt = {step_s:g} s")
-        tasks = [asyncio.create_task(self._vehicle_loop(slot, t0), name=f"loop {slot.vehicle.name}")
-                 for slot in self.slots]
+        tasks = [asyncio.create_task(self._group_loop(group, t0), name=f"loop {group[0].vehicle.name}…{group[-1].vehicle.name}")
+                 for group in self._groups()]
         monitor = asyncio.create_task(self._monitor(t0), name="mission-monitor")
         try:
             await self._stop.wait()
         finally:
             await _cancel(*tasks, monitor)
 
-    def _phase(self, slot: _Slot) -> float:
-        return LOOP_PHASE_SPREAD * self.scenario.step_s * slot.k / max(len(self.slots), 1)
+    def _groups(self) -> list[list[_Slot]]:
+        """The slots (in order of k) cut into min(K, MAX_PHASE_GROUPS) runs of consecutive k,
+        as even as they go."""
+        count = min(len(self.slots), MAX_PHASE_GROUPS)
+        bounds = [len(self.slots) * g // count for g in range(count + 1)] if count else [0]
+        return [self.slots[a:b] for a, b in itertools.pairwise(bounds)]
 
-    async def _vehicle_loop(self, slot: _Slot, t0: float) -> None:
+    def _phase(self, group: list[_Slot]) -> float:
+        """0.8 δt · k / K for the group's first vehicle k: a vehicle alone keeps its own phase."""
+        return LOOP_PHASE_SPREAD * self.scenario.step_s * group[0].k / max(len(self.slots), 1)
+
+    async def _group_loop(self, group: list[_Slot], t0: float) -> None:
         step_s = self.scenario.step_s
-        base = t0 + self._phase(slot)
+        base = t0 + self._phase(group)
         step = 0
         await self.clock.sleep_until(base)
-        await _cancel(slot.hover)
-        slot.hover = None
-        slot.mode_check_after_s = self.clock.now() + 1.5
-        while not slot.lost and slot.override is None:
+        for slot in group:
+            await _cancel(slot.hover)
+            slot.hover = None
+            slot.mode_check_after_s = self.clock.now() + 1.5
+        while members := [slot for slot in group if not slot.lost and slot.override is None]:
             deadline = base + step * step_s
             await self.clock.sleep_until(deadline)
-            if slot.lost or slot.override is not None:
+            ticking = []
+            for slot in members:
+                if slot.lost or slot.override is not None:
+                    continue
+                self._check_mode(slot)
+                if slot.override is None:
+                    ticking.append(slot)
+            if not ticking:
                 return
-            self._check_mode(slot)
-            if slot.override is not None:
-                return
-            self._tick(slot, step, deadline)
+            self._tick(ticking, step, deadline)
             # Absolute deadlines: the next slot is the next one still in the future. The ones
             # passed meanwhile are scored as the last setpoint held (the autopilot kept it).
             behind = math.floor((self.clock.now() - base) / step_s)
             for skipped in range(step + 1, behind + 1):
-                self._skipped_tick(slot, skipped, base + skipped * step_s)
+                self._skipped_tick(ticking, skipped, base + skipped * step_s)
             step = max(step + 1, behind + 1)
 
     def _check_mode(self, slot: _Slot) -> None:
@@ -562,20 +593,11 @@ class Mission:
             self.recorder.event("failsafe", str(exc), slot.k, "warning")
         slot.mode_check_after_s = self.clock.now() + 1.5
 
-    def _peers(self, slot: _Slot) -> PeerPrediction:
-        """Where the other vehicles may be now: their measured positions moved on by their age
-        (a silent one flies on, then stops or returns home, in a growing bubble)."""
-        peers, index = self._fleet_snapshot()
-        row = index.get(slot.k)
-        if row is None:
-            return peers
-        return PeerPrediction(*(np.delete(a, row, 0) for a in (peers.xy_m, peers.to_xy_m, peers.velocity_mps,
-                                                                peers.radius_m)))
-
     def _fleet_snapshot(self) -> tuple[PeerPrediction, dict[int, int]]:
-        """Every vehicle's predicted position as arrays, rebuilt at most every
-        PEER_SNAPSHOT_S: the loops tick in a burst across the slot, and rebuilding K rows for
-        each of K vehicles would cost O(K²) per slot."""
+        """Where every vehicle may be now, as arrays (the measured positions moved on by their
+        age: a silent one flies on, then stops or returns home, in a growing bubble), and each
+        vehicle's row; rebuilt at most every PEER_SNAPSHOT_S, since the groups tick in a burst
+        across the slot. The shield leaves each vehicle's own row out of its peers."""
         now = self.clock.now()
         if self._snapshot is None or now - self._snapshot[0] > PEER_SNAPSHOT_S:
             known = [o for o in self.slots if o.vehicle.state.has_position]
@@ -605,61 +627,90 @@ class Mission:
         slot.frozen = frozen
         return frozen
 
-    def _tick(self, slot: _Slot, step: int, deadline: float) -> None:
+    def _tick(self, group: list[_Slot], step: int, deadline: float) -> None:
+        """One tick of a group's members (in order of k): score each, then the fallbacks per
+        vehicle (stalled, frozen), one batched decision for the rest, send, record."""
         now = self.clock.now()
         lateness_s = max(now - deadline, 0.0)
-        vehicle, controller = slot.vehicle, slot.controller
-        s = vehicle.state
-        score = self.ledger.score(slot.k, s.xy_m, s.speed_mps)
-        controller.add_collected(score.step_bits)
-        remaining = self.ledger.remaining_bits
-        shield: ShieldAction | LoopFallback | None
-        decision: Decision | None = None
+        states = [slot.vehicle.state for slot in group]
+        ks = np.array([slot.k for slot in group])
+        xy = np.array([s.xy_m for s in states], dtype=np.float64).reshape(-1, 2)
+        scores = self.ledger.score_many(ks, xy, [s.speed_mps for s in states])
+        collected = self.ledger.collected_kn[ks]
+        observation = self.controller.observation(ks, xy, collected)
+        action = np.zeros((len(group), 2))
+        # What each record says: 'stalled' for all where the tick started too late for a decision.
+        outcome: list[tuple[ShieldAction | LoopFallback | None, bool]] = [("stalled", True)] * len(group)
         if lateness_s > self.config.stall_after_s:
-            self._send_hover(slot)
-            shield, flag, observation, action = "stalled", True, controller.observation(s.xy_m), (0.0, 0.0)
-        elif self._position_frozen(slot, now):
-            self._send_hover(slot, hold_height=False)
-            shield, flag, observation, action = "frozen", True, controller.observation(s.xy_m), (0.0, 0.0)
+            for slot in group:
+                self._send_hover(slot)
         else:
-            age_s = now - s.position_time_s + self.config.link_latency_s
-            decision = controller.decide(s.xy_m, s.relative_altitude_m, remaining, self._peers(slot), age_s)
-            observation, action = np.asarray(decision.observation), decision.action
-            if self.clock.now() - now > self.scenario.step_s:
-                # The policy overran its slot: its decision is stale, hold the last safe setpoint.
-                vehicle.send_velocity_ned(*slot.last_setpoint, slot.last_yaw_rad)
-                shield, flag = "stale", True
-            else:
-                vn, ve, _ = decision.setpoint_ned_mps
-                moving = math.hypot(vn, ve) > HOVER_SPEED_MPS
-                yaw = self.frame.heading_to_yaw_rad(decision.heading_rad) if moving else slot.last_yaw_rad
-                vehicle.send_velocity_ned(*decision.setpoint_ned_mps, yaw)
-                controller.commit(decision)
-                slot.last_setpoint, slot.last_yaw_rad = decision.setpoint_ned_mps, yaw
-                shield, flag = decision.shield, decision.safety_flag
-        self._record(slot, step, now, lateness_s, score, observation, action, shield, flag)
+            flying = []
+            for i, slot in enumerate(group):
+                if self._position_frozen(slot, now):
+                    self._send_hover(slot, hold_height=False)
+                    outcome[i] = ("frozen", True)
+                else:
+                    flying.append(i)
+            if flying:
+                decisions = self._decide([group[i] for i in flying], xy[flying], collected[flying], now)
+                observation[flying], action[flying] = decisions.observation, decisions.action
+                overran = self.clock.now() - now > self.scenario.step_s
+                for row, i in enumerate(flying):
+                    outcome[i] = self._send_decision(group[i], decisions, row, overran)
+                if not overran:
+                    self.controller.commit(decisions)
+        for i, slot in enumerate(group):
+            self._record(slot, step, now, lateness_s, scores[i], observation[i], action[i], *outcome[i])
 
-    def _skipped_tick(self, slot: _Slot, step: int, deadline: float) -> None:
-        """A slot the loop woke too late for: scored at the measured state, as the last
-        setpoint held ('stale'), so that energy and collection are not under-counted."""
+    def _decide(self, members: list[_Slot], xy: np.ndarray, collected_kn: np.ndarray, now: float) -> Decisions:
+        """One decision for `members` against the peer snapshot (each one's own row left out)."""
+        peers, index = self._fleet_snapshot()
+        states = [slot.vehicle.state for slot in members]
+        ages = np.array([now - s.position_time_s for s in states]) + self.config.link_latency_s
+        return self.controller.decide(np.array([slot.k for slot in members]), xy,
+                                      [s.relative_altitude_m for s in states], self.ledger.remaining_bits,
+                                      collected_kn, peers, np.array([index.get(slot.k, -1) for slot in members]), ages)
+
+    def _send_decision(self, slot: _Slot, decisions: Decisions, row: int,
+                       overran: bool) -> tuple[ShieldAction | LoopFallback | None, bool]:
+        """Send one member's setpoint, or, where the decision overran its slot and is stale, the
+        last safe setpoint again; what the record says about it."""
+        if overran:
+            slot.vehicle.send_velocity_ned(*slot.last_setpoint, slot.last_yaw_rad)
+            return "stale", True
+        setpoint = decisions.setpoint_ned_mps[row]
+        vn, ve, _ = setpoint
+        moving = math.hypot(vn, ve) > HOVER_SPEED_MPS
+        yaw = self.frame.heading_to_yaw_rad(float(decisions.heading_rad[row])) if moving else slot.last_yaw_rad
+        slot.vehicle.send_velocity_ned(*setpoint, yaw)
+        slot.last_setpoint, slot.last_yaw_rad = setpoint, yaw
+        return decisions.shield[row], bool(decisions.safety_flag[row])
+
+    def _skipped_tick(self, group: list[_Slot], step: int, deadline: float) -> None:
+        """A slot the loop woke too late for: each member scored at its measured state, as the
+        last setpoint held ('stale'), so that energy and collection are not under-counted."""
         now = self.clock.now()
-        s = slot.vehicle.state
-        score = self.ledger.score(slot.k, s.xy_m, s.speed_mps)
-        slot.controller.add_collected(score.step_bits)
-        self._record(slot, step, now, max(now - deadline, 0.0), score, slot.controller.observation(s.xy_m),
-                     (0.0, 0.0), "stale", True)
+        states = [slot.vehicle.state for slot in group]
+        ks = np.array([slot.k for slot in group])
+        xy = np.array([s.xy_m for s in states], dtype=np.float64).reshape(-1, 2)
+        scores = self.ledger.score_many(ks, xy, [s.speed_mps for s in states])
+        observation = self.controller.observation(ks, xy, self.ledger.collected_kn[ks])
+        for i, slot in enumerate(group):
+            self._record(slot, step, now, max(now - deadline, 0.0), scores[i], observation[i], (0.0, 0.0), "stale", True)
 
     def _record(self, slot: _Slot, step: int, now: float, lateness_s: float, score: TickScore, observation: np.ndarray,
-                action: tuple[float, float], shield: ShieldAction | LoopFallback | None, flag: bool) -> None:
-        vehicle = slot.vehicle
-        s = vehicle.state
+                action: np.ndarray | tuple[float, float], shield: ShieldAction | LoopFallback | None, flag: bool) -> None:
+        s = slot.vehicle.state
+        x, y = s.xy_m
+        a_v, a_theta = action
         tick = VehicleTick(
-            vehicle=slot.k, system_id=vehicle.system_id, step=step, time_s=now, lateness_ms=lateness_s * 1000.0,
-            xy_m=(float(s.xy_m[0]), float(s.xy_m[1])), altitude_m=float(s.relative_altitude_m),
-            velocity_ned_mps=tuple(float(x) for x in s.velocity_ned_mps),  # type: ignore[arg-type]
+            vehicle=slot.k, system_id=slot.vehicle.system_id, step=step, time_s=now, lateness_ms=lateness_s * 1000.0,
+            xy_m=(float(x), float(y)), altitude_m=float(s.relative_altitude_m),
+            velocity_ned_mps=tuple(float(v) for v in s.velocity_ned_mps),  # type: ignore[arg-type]
             speed_mps=float(s.speed_mps), heading_rad=float(s.course_rad), battery_pct=float(s.battery_pct),
-            mode=s.mode, mode_id=int(s.mode_id), observation=tuple(float(o) for o in observation),
-            action=(float(action[0]), float(action[1])), setpoint_ned_mps=slot.last_setpoint, shield=shield,
+            mode=s.mode, mode_id=int(s.mode_id), observation=tuple(np.asarray(observation, dtype=np.float64).tolist()),
+            action=(float(a_v), float(a_theta)), setpoint_ned_mps=slot.last_setpoint, shield=shield,
             safety_flag=bool(flag), collected_step_bits=score.step_bits, collected_total_bits=score.total_bits,
             energy_j=score.energy_j,
         )

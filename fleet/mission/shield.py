@@ -1,8 +1,8 @@
 """The safety shield: every velocity setpoint passes a geofence and a separation filter.
 
 Pure functions over the vehicles' measured field-frame positions and velocities; the mission
-loop calls `shield_setpoint` once per vehicle per tick (δt = 0.1 s) between the policy and the
-autopilot.
+loop calls `shield_setpoints` once per phase group per tick (δt = 0.1 s), for every member at
+once, between the policy and the autopilot; `shield_setpoint` is the same for one vehicle.
 
 Both filters use the braking law: a vehicle that reacts to a new setpoint after a response time
 τ and then decelerates at a may approach a boundary at distance d no faster than
@@ -29,7 +29,6 @@ closer than d_safe) or when the shield had to change the setpoint.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -131,7 +130,19 @@ class ShieldResult:
     """C_k for the policy's next observation."""
 
 
-def braking_speed_mps(distance_m: np.ndarray | float, brake_accel_mps2: float, response_time_s: float = 0.0) -> np.ndarray:
+@dataclass(frozen=True)
+class ShieldResults:
+    """`ShieldResult` for M vehicles at once."""
+
+    velocity_xy_mps: np.ndarray
+    """[M, 2] safe field-frame velocity setpoints."""
+    intervention: list[ShieldAction | None]
+    safety_flag: np.ndarray
+    """[M] bool, C_k for each vehicle's next observation."""
+
+
+def braking_speed_mps(distance_m: np.ndarray | float, brake_accel_mps2: float,
+                      response_time_s: np.ndarray | float = 0.0) -> np.ndarray:
     """f(d) = sign(d) a (√(τ² + 2|d|/a) − τ): the fastest approach that still stops within d."""
     d = np.asarray(distance_m, dtype=np.float64)
     a, tau = brake_accel_mps2, response_time_s
@@ -139,22 +150,65 @@ def braking_speed_mps(distance_m: np.ndarray | float, brake_accel_mps2: float, r
 
 
 def geofence_velocity(xy_m: np.ndarray, velocity_xy_mps: np.ndarray, config: ShieldConfig,
-                      response_time_s: float | None = None) -> np.ndarray:
-    """Clip a field-frame velocity per axis so the vehicle can stop inside the margin box."""
+                      response_time_s: np.ndarray | float | None = None) -> np.ndarray:
+    """Clip field-frame velocities ([..., 2], τ per vehicle [...]) per axis so that each
+    vehicle can stop inside the margin box."""
     low = config.geofence_margin_m
     high = config.field_size_m - config.geofence_margin_m
-    tau = config.response_time_s if response_time_s is None else response_time_s
-    vmax = braking_speed_mps(high - xy_m, config.brake_accel_mps2, tau)
-    vmin = -braking_speed_mps(xy_m - low, config.brake_accel_mps2, tau)
-    return np.clip(velocity_xy_mps, vmin, vmax)
+    tau = np.asarray(config.response_time_s if response_time_s is None else response_time_s, dtype=np.float64)[..., None]
+    # Both bounds in one call of the braking law: [..., 4] = (to the high edges, to the low ones).
+    limits = braking_speed_mps(np.concatenate([high - xy_m, xy_m - low], -1), config.brake_accel_mps2, tau)
+    return np.minimum(np.maximum(velocity_xy_mps, -limits[..., 2:]), limits[..., :2])
 
 
 def nearest_on_segments(xy_m: np.ndarray, start_m: np.ndarray, end_m: np.ndarray) -> np.ndarray:
-    """The point of each segment [start, end] ([M, 2] each) nearest to `xy_m` [2]."""
+    """The point of each segment [start, end] ([P, 2] each) nearest to each of `xy_m` [..., 2]:
+    [P, ..., 2] (peers first, so that sums over peers run in their order)."""
     along = end_m - start_m
     length2 = (along * along).sum(-1)
-    t = np.clip(((xy_m - start_m) * along).sum(-1) / np.maximum(length2, 1e-12), 0.0, 1.0)
-    return start_m + t[:, None] * along
+    shape = (len(start_m),) + (1,) * (np.ndim(xy_m) - 1)
+    along_b, start_b = along.reshape(shape + (2,)), start_m.reshape(shape + (2,))
+    t = np.clip(((xy_m - start_b) * along_b).sum(-1) / np.maximum(length2, 1e-12).reshape(shape), 0.0, 1.0)
+    return start_b + t[..., None] * along_b
+
+
+@dataclass(frozen=True)
+class _PeerGeometry:
+    """Each vehicle's offset to each peer's capsule ([P, M, 2], the peer's nearest point
+    minus the vehicle) and which pairs count (a vehicle is not its own peer)."""
+
+    offset_m: np.ndarray
+    counts: np.ndarray
+    """[P, M] bool."""
+
+
+def _peer_geometry(xy_m: np.ndarray, peers_xy_m: np.ndarray, peers_to_xy_m: np.ndarray | None,
+                   own_rows: np.ndarray | None) -> _PeerGeometry:
+    nearest = (peers_xy_m[:, None, :] if peers_to_xy_m is None
+               else nearest_on_segments(xy_m, peers_xy_m, peers_to_xy_m))
+    counts = np.ones((len(peers_xy_m), len(xy_m)), dtype=bool)
+    if own_rows is not None:
+        counts &= np.arange(len(peers_xy_m))[:, None] != np.asarray(own_rows)[None, :]
+    return _PeerGeometry(nearest - xy_m[None, :, :], counts)
+
+
+def _separate(velocity_xy_mps: np.ndarray, peers_velocity_mps: np.ndarray, geometry: _PeerGeometry,
+              config: ShieldConfig, tau: np.ndarray, peers_radius_m: np.ndarray | None) -> np.ndarray:
+    """`separation_velocity` for M vehicles ([M, 2], τ [M]) against P peers."""
+    if geometry.offset_m.shape[0] == 0:
+        return velocity_xy_mps
+    offset = geometry.offset_m
+    dist = np.sqrt((offset * offset).sum(-1))  # [P, M]
+    # Coincident positions have no direction; push apart along +x so the result is deterministic.
+    unit = np.where(dist[..., None] > 1e-9, offset / np.maximum(dist, 1e-9)[..., None], np.array([1.0, 0.0]))
+    closing = ((velocity_xy_mps[None, :, :] - peers_velocity_mps[:, None, :]) * unit).sum(-1)
+    gap = dist - config.safe_distance_m - config.separation_margin_m
+    if peers_radius_m is not None:
+        gap = gap - peers_radius_m[:, None]
+    allowed = braking_speed_mps(gap, config.brake_accel_mps2, tau[None, :])
+    excess = np.where(geometry.counts, np.maximum(closing - allowed, 0.0), 0.0)
+    # Summed over the peers axis first, one peer after another as for a single vehicle.
+    return velocity_xy_mps - (excess[..., None] * unit).sum(0)
 
 
 def separation_velocity(
@@ -164,26 +218,56 @@ def separation_velocity(
 ) -> np.ndarray:
     """Remove, along the line to each peer, the closing speed beyond what the braking law allows.
 
-    peers_xy [M, 2] and peers_velocity [M, 2] (measured or predicted); a peer is the capsule
-    from peers_xy to peers_to_xy widened by peers_radius [M] (default: the point itself);
+    peers_xy [P, 2] and peers_velocity [P, 2] (measured or predicted); a peer is the capsule
+    from peers_xy to peers_to_xy widened by peers_radius [P] (default: the point itself);
     returns the adjusted velocity [2].
     """
-    if len(peers_xy_m) == 0:
-        return velocity_xy_mps
-    tau = config.response_time_s if response_time_s is None else response_time_s
-    if peers_to_xy_m is not None:
-        peers_xy_m = nearest_on_segments(xy_m, peers_xy_m, peers_to_xy_m)
-    offset = peers_xy_m - xy_m
-    dist = np.sqrt((offset * offset).sum(-1))
-    # Coincident positions have no direction; push apart along +x so the result is deterministic.
-    unit = np.where(dist[:, None] > 1e-9, offset / np.maximum(dist, 1e-9)[:, None], np.array([1.0, 0.0]))
-    closing = ((velocity_xy_mps - peers_velocity_mps) * unit).sum(-1)
-    gap = dist - config.safe_distance_m - config.separation_margin_m
-    if peers_radius_m is not None:
-        gap = gap - peers_radius_m
-    allowed = braking_speed_mps(gap, config.brake_accel_mps2, tau)
-    excess = np.maximum(closing - allowed, 0.0)
-    return velocity_xy_mps - (excess[:, None] * unit).sum(0)
+    tau = np.array([config.response_time_s if response_time_s is None else response_time_s])
+    own = np.asarray(xy_m, dtype=np.float64).reshape(1, 2)
+    geometry = _peer_geometry(own, np.asarray(peers_xy_m, dtype=np.float64).reshape(-1, 2), peers_to_xy_m, None)
+    return _separate(np.asarray(velocity_xy_mps, dtype=np.float64).reshape(1, 2),
+                     np.asarray(peers_velocity_mps, dtype=np.float64).reshape(-1, 2), geometry, config, tau,
+                     peers_radius_m)[0]
+
+
+def shield_setpoints(
+    xy_m: np.ndarray,
+    velocity_xy_mps: np.ndarray,
+    peers: PeerPrediction,
+    own_rows: np.ndarray | None,
+    left_field: np.ndarray,
+    config: ShieldConfig,
+    position_age_s: np.ndarray | float = 0.0,
+) -> ShieldResults:
+    """The safe setpoints of M vehicles (xy, desired velocity [M, 2]) against the peers'
+    prediction [P], why the shield changed each and C_k: `shield_setpoint` for each of them.
+
+    `own_rows` [M] is each vehicle's own row in `peers` (−1 where it has none), left out of
+    its peers; `left_field` [M] and `position_age_s` [M] as for `shield_setpoint`.
+    """
+    xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+    desired = np.asarray(velocity_xy_mps, dtype=np.float64).reshape(-1, 2)
+    peers_xy = np.asarray(peers.xy_m, dtype=np.float64).reshape(-1, 2)
+    peers_v = np.asarray(peers.velocity_mps, dtype=np.float64).reshape(-1, 2)
+    tau = config.response_time_s + np.maximum(np.asarray(position_age_s, dtype=np.float64), 0.0) + np.zeros(len(xy))
+    geometry = _peer_geometry(xy, peers_xy, peers.to_xy_m, own_rows)
+    separated = _separate(desired, peers_v, geometry, config, tau, peers.radius_m)
+    fenced = geofence_velocity(xy, separated, config, tau)
+    moved_apart = np.abs(separated - desired).max(-1) > 1e-6
+    fenced_in = np.abs(fenced - separated).max(-1) > 1e-6
+    intervention: list[ShieldAction | None] = [
+        "separation" if s else "geofence" if g else None for s, g in zip(moved_apart.tolist(), fenced_in.tolist(), strict=True)
+    ]
+    # sim.kinematics.separation_conflict's test for these vehicles' rows only: all K² pairs
+    # would cost O(K²) per tick at a hundred vehicles.
+    offset = geometry.offset_m
+    conflict = (((offset * offset).sum(-1) < config.safe_distance_m**2) & geometry.counts).any(0)
+    flag = np.asarray(left_field, dtype=bool).reshape(-1) | conflict | moved_apart | fenced_in
+    bad = ~np.isfinite(fenced).all(-1)
+    if bad.any():
+        i = int(bad.argmax())
+        raise ValueError(f"shield produced a non-finite setpoint from velocity {desired[i]} at {xy[i]}")
+    return ShieldResults(fenced, intervention, flag)
 
 
 def shield_setpoint(
@@ -204,24 +288,11 @@ def shield_setpoint(
     as `predict_peers` moved them on); `position_age_s`, how old the own position is, adds
     to the response time: the vehicle is that much further along than it was seen.
     """
-    desired = np.asarray(velocity_xy_mps, dtype=np.float64)
     peers_xy = np.asarray(peers_xy_m, dtype=np.float64).reshape(-1, 2)
-    peers_v = np.asarray(peers_velocity_mps, dtype=np.float64).reshape(-1, 2)
-    tau = config.response_time_s + max(position_age_s, 0.0)
-    separated = separation_velocity(xy_m, desired, peers_xy, peers_v, config, tau, peers_to_xy_m, peers_radius_m)
-    fenced = geofence_velocity(xy_m, separated, config, tau)
-    intervention: ShieldAction | None = None
-    if float(np.abs(separated - desired).max()) > 1e-6:
-        intervention = "separation"
-    elif float(np.abs(fenced - separated).max()) > 1e-6:
-        intervention = "geofence"
-    # sim.kinematics.separation_conflict's test for this vehicle's row only: all K² pairs
-    # would cost O(K²) per tick at a hundred vehicles.
-    nearest = peers_xy if peers_to_xy_m is None else nearest_on_segments(xy_m, peers_xy, peers_to_xy_m)
-    offset = nearest - xy_m
-    conflict = bool(((offset * offset).sum(-1) < config.safe_distance_m**2).any())
-    flag = bool(left_field) or conflict or intervention is not None
-    vx, vy = float(fenced[0]), float(fenced[1])
-    if not (math.isfinite(vx) and math.isfinite(vy)):
-        raise ValueError(f"shield produced a non-finite setpoint from velocity {velocity_xy_mps} at {xy_m}")
-    return ShieldResult((vx, vy), intervention, flag)
+    peers = PeerPrediction(peers_xy, peers_xy if peers_to_xy_m is None else np.asarray(peers_to_xy_m, dtype=np.float64),
+                           np.asarray(peers_velocity_mps, dtype=np.float64).reshape(-1, 2),
+                           np.zeros(len(peers_xy)) if peers_radius_m is None else np.asarray(peers_radius_m, dtype=np.float64))
+    result = shield_setpoints(np.asarray(xy_m).reshape(1, 2), np.asarray(velocity_xy_mps).reshape(1, 2), peers, None,
+                              np.array([left_field]), config, position_age_s)
+    vx, vy = result.velocity_xy_mps[0].tolist()
+    return ShieldResult((vx, vy), result.intervention[0], bool(result.safety_flag[0]))

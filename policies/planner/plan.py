@@ -33,6 +33,7 @@ so that lag, noise or other UAVs' work never leave it following a stale schedule
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -42,7 +43,7 @@ from policies.planner.geometry import (
     smallest_enclosing_circle,
     travel_steps,
 )
-from policies.planner.steer import steer_to
+from policies.planner.steer import steer
 from policies.planner.tour import (
     held_karp_order,
     held_karp_path,
@@ -178,20 +179,30 @@ def plan_for_stations(scenario: Scenario, stations: tuple[Station, ...], radius_
 
 @dataclass
 class PlanFollower:
-    """The closed-loop decision of one plan: hold point and action from a UAV's own state
-    and the ledger. Holds no episode state; `_circle_centres` only memoises geometry."""
+    """The closed-loop decision of one plan: hold points and actions from UAVs' own states
+    and the ledger, for any set of UAVs at once. Holds no episode state; `_circle_centres`
+    only memoises geometry.
+
+    What depends on the ledger alone (which stations still hold data, and their hold
+    points) is worked out once per call as one mask over the [S, N] station membership;
+    what is left per UAV is a walk along its own tour of a few stations and `steer`."""
 
     scenario: Scenario
     plan: Plan
     _offsets: np.ndarray = field(init=False, repr=False)
     _station_of: np.ndarray = field(init=False, repr=False)
+    _members: np.ndarray = field(init=False, repr=False)
+    """[S, N] bool: sensor n belongs to station s."""
     _circle_centres: dict[tuple[int, ...], np.ndarray] = field(init=False, repr=False, default_factory=dict)
 
     def __post_init__(self) -> None:
+        n, stations = self.scenario.num_sensors, self.plan.stations
         self._offsets = helper_offsets_m(self.scenario)
-        self._station_of = np.empty(self.scenario.num_sensors, dtype=np.int64)
-        for s, station in enumerate(self.plan.stations):
+        self._station_of = np.empty(n, dtype=np.int64)
+        self._members = np.zeros((len(stations), n), dtype=bool)
+        for s, station in enumerate(stations):
             self._station_of[list(station.sensors)] = s
+            self._members[s, list(station.sensors)] = True
 
     def _centre(self, sensors: tuple[int, ...]) -> np.ndarray:
         if sensors not in self._circle_centres:
@@ -199,29 +210,54 @@ class PlanFollower:
             self._circle_centres[sensors] = np.array(circle.centre_xy_m)
         return self._circle_centres[sensors]
 
-    def _hold_point(self, agent: int, station: int, remaining_bits: np.ndarray, helping: bool) -> np.ndarray:
-        active = tuple(n for n in self.plan.stations[station].sensors if remaining_bits[n] > 0.0)
-        point = self._centre(active) + (self._offsets[agent] if helping else 0.0)
+    def targets_xy_m(self, agents: Sequence[int], xy_m: np.ndarray, remaining_bits: np.ndarray) -> list[np.ndarray | None]:
+        """Where each of UAVs `agents` (at xy [M, 2]) should be now; None once every sensor
+        is empty (hover)."""
+        open_sensors = remaining_bits > 0.0
+        is_open = open_sensors.tolist()
+        station_open = (self._members & open_sensors).any(-1).tolist()
+        stations = [next((s for s in self.plan.tours[agent] if station_open[s]), -1) for agent in agents]
+        helpers = [i for i, s in enumerate(stations) if s < 0]
+        open_idx = np.flatnonzero(open_sensors)
+        if helpers and len(open_idx) == 0:
+            helpers = []  # every sensor is empty: nothing to help with
+        if helpers:
+            # With its own tour done a UAV helps at the station of its nearest non-empty sensor.
+            gaps = np.linalg.norm(self.scenario.sensor_xy_m[open_idx][None, :, :] - xy_m[helpers][:, None, :], axis=-1)
+            for i, nearest in zip(helpers, open_idx[gaps.argmin(-1)].tolist(), strict=True):
+                stations[i] = int(self._station_of[nearest])
+        rows = [i for i, s in enumerate(stations) if s >= 0]
+        if not rows:
+            return [None] * len(stations)
+        # The centre of the smallest circle around each station's non-empty sensors (helpers
+        # shifted by their offset), kept inside the field.
+        centres = {s: self._centre(tuple(n for n in self.plan.stations[s].sensors if is_open[n]))
+                   for s in {stations[i] for i in rows}}
+        helping = set(helpers)
+        shift = np.where(np.array([i in helping for i in rows])[:, None], self._offsets[[agents[i] for i in rows]], 0.0)
         size = self.scenario.field_size_m
-        return np.clip(point, FIELD_MARGIN_M, size - FIELD_MARGIN_M)
+        points = np.clip(np.array([centres[stations[i]] for i in rows]) + shift, FIELD_MARGIN_M, size - FIELD_MARGIN_M)
+        targets: list[np.ndarray | None] = [None] * len(stations)
+        for row, i in enumerate(rows):
+            targets[i] = points[row]
+        return targets
 
     def target_xy_m(self, agent: int, xy_m: np.ndarray, remaining_bits: np.ndarray) -> np.ndarray | None:
         """Where UAV `agent` should be now; None once every sensor is empty (hover)."""
-        for station in self.plan.tours[agent]:
-            if any(remaining_bits[n] > 0.0 for n in self.plan.stations[station].sensors):
-                return self._hold_point(agent, station, remaining_bits, helping=False)
-        open_sensors = np.nonzero(remaining_bits > 0.0)[0]
-        if len(open_sensors) == 0:
-            return None
-        gaps = np.linalg.norm(self.scenario.sensor_xy_m[open_sensors] - xy_m, axis=-1)
-        nearest = int(open_sensors[int(gaps.argmin())])
-        return self._hold_point(agent, int(self._station_of[nearest]), remaining_bits, helping=True)
+        return self.targets_xy_m([agent], np.asarray(xy_m, dtype=np.float64).reshape(1, 2), remaining_bits)[0]
 
-    def action(self, agent: int, xy_m: np.ndarray, speed_mps: float, heading_rad: float, remaining_bits: np.ndarray) -> np.ndarray:
-        target = self.target_xy_m(agent, xy_m, remaining_bits)
-        if target is None:
-            target = xy_m
-        return steer_to(xy_m, speed_mps, heading_rad, target, self.scenario.flight, self.scenario.step_s)
+    def actions(self, agents: Sequence[int], xy_m: np.ndarray, speed_mps: np.ndarray, heading_rad: np.ndarray,
+                remaining_bits: np.ndarray) -> np.ndarray:
+        """[M, 2] actions of UAVs `agents` from their xy [M, 2], v and θ [M]: steer to the
+        target, or brake to a hover where they are once there is none."""
+        flight, step_s = self.scenario.flight, self.scenario.step_s
+        xy = np.asarray(xy_m, dtype=np.float64).reshape(-1, 2)
+        here = xy.tolist()
+        targets = self.targets_xy_m(agents, xy, remaining_bits)
+        return np.array([steer(x, y, v, theta, *(p if t is None else t.tolist()), flight, step_s)
+                         for (x, y), p, v, theta, t in zip(here, here, np.asarray(speed_mps).tolist(),
+                                                          np.asarray(heading_rad).tolist(), targets, strict=True)],
+                        dtype=np.float64).reshape(-1, 2)
 
 
 @dataclass(frozen=True)
@@ -237,11 +273,9 @@ def simulate_plan(scenario: Scenario, plan: Plan) -> SimulatedRun:
     follower = PlanFollower(scenario, plan)
     state = initial_state(scenario, np.zeros(()))
     sensor_xy = scenario.sensor_xy_m
+    agents = range(scenario.num_uavs)
     for _ in range(scenario.max_steps):
-        action = np.stack([
-            follower.action(k, state.xy_m[k], float(state.speed_mps[k]), float(state.heading_rad[k]), state.remaining_bits)
-            for k in range(scenario.num_uavs)
-        ])
+        action = follower.actions(agents, state.xy_m, state.speed_mps, state.heading_rad, state.remaining_bits)
         result = transition(state, action, scenario, sensor_xy)
         state = result.state
         if bool(result.terminated):

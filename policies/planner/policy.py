@@ -11,6 +11,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,26 +42,37 @@ class PlannerPolicy(Policy):
         """Nothing to forget: every action is a function of the current observation and
         ledger alone, which is what keeps the policy right when a vehicle lags its plan."""
 
-    def _own_state(self, obs: np.ndarray) -> tuple[np.ndarray, float, float]:
+    def _actions(self, agents: Sequence[int], obs: np.ndarray, remaining_bits: np.ndarray) -> np.ndarray:
+        """[M, 2] from obs [M, 5 + 3N] (float64) of UAVs `agents`: the own x, y, v, θ de-normalised."""
         size = self.scenario.field_size_m
-        xy = np.array([obs[0] * size, obs[1] * size], dtype=np.float64)
-        return xy, float(obs[2]) * self.scenario.flight.max_speed_mps, float(obs[3]) * math.pi
+        xy = obs[:, :2] * size
+        speed = obs[:, 2] * self.scenario.flight.max_speed_mps
+        heading = obs[:, 3] * math.pi
+        return self.follower.actions(agents, xy, speed, heading, remaining_bits)
 
-    def _action(self, agent: int, obs: np.ndarray, remaining_bits: np.ndarray) -> np.ndarray:
-        xy, speed, heading = self._own_state(obs)
-        return self.follower.action(agent, xy, speed, heading, remaining_bits)
+    def act_agents(self, agents: Sequence[int], obs: torch.Tensor, remaining_bits: torch.Tensor) -> torch.Tensor:
+        ks = [int(k) for k in agents]
+        if ks and not 0 <= min(ks) <= max(ks) < self.scenario.num_uavs:
+            raise ValueError(f"agents must be in [0, {self.scenario.num_uavs}), got {ks}")
+        obs_np = torch.as_tensor(obs).detach().cpu().numpy().astype(np.float64)
+        rem_np = torch.as_tensor(remaining_bits).detach().cpu().numpy().astype(np.float64)
+        if obs_np.shape != (len(ks), self.scenario.obs_dim) or rem_np.shape != (self.scenario.num_sensors,):
+            raise ValueError(
+                f"act_agents expects obs [{len(ks)}, {self.scenario.obs_dim}] and remaining [{self.scenario.num_sensors}], "
+                f"got {list(obs_np.shape)} and {list(rem_np.shape)}"
+            )
+        return torch.from_numpy(self._actions(ks, obs_np, rem_np).astype(np.float32))
 
     def act_agent(self, agent: int, obs: torch.Tensor, remaining_bits: torch.Tensor) -> torch.Tensor:
         if not 0 <= agent < self.scenario.num_uavs:
             raise ValueError(f"agent must be in [0, {self.scenario.num_uavs}), got {agent}")
-        obs_np = torch.as_tensor(obs).detach().cpu().double().numpy()
-        rem_np = torch.as_tensor(remaining_bits).detach().cpu().double().numpy()
-        if obs_np.shape != (self.scenario.obs_dim,) or rem_np.shape != (self.scenario.num_sensors,):
+        obs_t = torch.as_tensor(obs)
+        if tuple(obs_t.shape) != (self.scenario.obs_dim,) or tuple(torch.as_tensor(remaining_bits).shape) != (self.scenario.num_sensors,):
             raise ValueError(
                 f"act_agent expects obs [{self.scenario.obs_dim}] and remaining [{self.scenario.num_sensors}], "
-                f"got {list(obs_np.shape)} and {list(rem_np.shape)}"
+                f"got {list(obs_t.shape)} and {list(torch.as_tensor(remaining_bits).shape)}"
             )
-        return torch.as_tensor(self._action(agent, obs_np, rem_np), dtype=torch.float32)
+        return self.act_agents([agent], obs_t[None, :], remaining_bits)[0]
 
     def act(self, obs: torch.Tensor, remaining_bits: torch.Tensor) -> torch.Tensor:
         obs_t = torch.as_tensor(obs)
@@ -72,7 +84,7 @@ class PlannerPolicy(Policy):
                 f"act expects obs [E, {k}, {self.scenario.obs_dim}] and remaining [E, {n}], "
                 f"got {list(obs_np.shape)} and {list(rem_np.shape)}"
             )
-        actions = np.array([[self._action(a, obs_np[e, a], rem_np[e]) for a in range(k)] for e in range(obs_np.shape[0])])
+        actions = np.array([self._actions(range(k), obs_np[e], rem_np[e]) for e in range(obs_np.shape[0])])
         return torch.as_tensor(actions, dtype=torch.float32, device=obs_t.device).reshape(obs_np.shape[0], k, 2)
 
 

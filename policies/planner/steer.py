@@ -26,8 +26,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from sim.kinematics import wrap_angle
 from sim.scenario import Flight
 
@@ -37,12 +35,14 @@ HEADING_GAIN = 0.28
 SPEED_GAIN = 0.28
 
 
-def steer_to(
-    xy_m: np.ndarray, speed_mps: float, heading_rad: float, target_xy_m: np.ndarray, flight: Flight, step_s: float
-) -> np.ndarray:
-    """Action [a_v, a_θ] that flies one UAV towards `target_xy_m` and stops over it."""
-    dx = float(target_xy_m[0]) - float(xy_m[0])
-    dy = float(target_xy_m[1]) - float(xy_m[1])
+def steer(x_m: float, y_m: float, speed_mps: float, heading_rad: float, target_x_m: float, target_y_m: float,
+          flight: Flight, step_s: float) -> tuple[float, float]:
+    """Action (a_v, a_θ) that flies one UAV at (x, y) towards the target and stops over it.
+
+    Plain floats and `math`: a batched caller runs it per UAV, where numpy's per-call cost
+    would be most of the work (and its atan2 and hypot differ from `math`'s in the last bit)."""
+    dx = target_x_m - x_m
+    dy = target_y_m - y_m
     distance = math.hypot(dx, dy)
     if distance <= HOLD_RADIUS_M:
         wanted, turn = 0.0, 0.0
@@ -54,7 +54,7 @@ def steer_to(
         wanted = min(flight.max_speed_mps, stop_speed, distance / step_s)
         wanted *= max(math.cos(left_after_turn), 0.0)
     throttle = _clip_unit(SPEED_GAIN * (wanted - speed_mps) / (flight.max_accel_mps2 * step_s))
-    return np.array([throttle, turn])
+    return throttle, turn
 
 
 def _clip_unit(value: float) -> float:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import shutil
 from pathlib import Path
 
@@ -120,18 +121,22 @@ def test_default_policy_matches_the_dynamics_else_flies_the_ideal_one_with_a_war
     assert capsys.readouterr().err == ""
 
 
-SHIPPED_SCENARIOS = sorted(
-    p.stem.removeprefix("matrs-") for p in (REPO_ROOT / "policies" / "pretrained").glob("matrs-*.pt")
+SHIPPED = sorted(
+    (json.loads(p.read_text())["scenario"], json.loads(p.read_text())["dynamics"])
+    for p in (REPO_ROOT / "policies" / "pretrained").glob("matrs-*.json")
 )
+"""(scenario, dynamics) of every shipped checkpoint, from its sidecar."""
 
 
-@pytest.mark.parametrize("name", SHIPPED_SCENARIOS)
-def test_every_shipped_default_collects_everything_on_its_scenario(name: str) -> None:
+@pytest.mark.parametrize(("name", "dynamics"), SHIPPED, ids=[f"{s}-{d}" for s, d in SHIPPED])
+def test_every_shipped_default_collects_everything_on_its_scenario(name: str, dynamics: str) -> None:
+    """`--policy default` under the dynamics a checkpoint was trained for picks it and completes."""
     from policies.evaluate import evaluate
 
-    scenario = load_scenario(REPO_ROOT / "scenarios" / f"{name}.toml")
+    scenario = with_dynamics(load_scenario(REPO_ROOT / "scenarios" / f"{name}.toml"), dynamics)
     policy = load_policy("default", scenario)
     assert policy_identity(policy)["algorithm"] == "matrs"
+    assert policy_identity(policy)["file"].endswith(f"matrs-{name}{'' if dynamics == 'ideal' else '-' + dynamics}.pt")
     result = evaluate(scenario, policy)
     assert result.collection_rate == pytest.approx(1.0)
     assert result.completion_steps is not None and result.completion_steps < scenario.max_steps

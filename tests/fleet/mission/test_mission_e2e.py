@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from typing import Any
 
 import numpy as np
@@ -106,6 +107,9 @@ class HeadOn:
 
     def act_agent(self, agent: int, obs: torch.Tensor, remaining: torch.Tensor) -> torch.Tensor:
         return torch.tensor([1.0, 0.0])
+
+    def act_agents(self, agents: Sequence[int], obs: torch.Tensor, remaining: torch.Tensor) -> torch.Tensor:
+        return torch.tensor([[1.0, 0.0]] * len(agents))
 
 
 @pytest.mark.slow

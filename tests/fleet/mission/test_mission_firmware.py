@@ -307,7 +307,7 @@ async def test_operator_command_reaches_every_vehicle_at_once(benchmark: Scenari
 
     clock = ScaledClock(SPEEDUP)
     mission = Mission(benchmark, load_policy("planner", benchmark), None, clock, CONFIG)  # type: ignore[arg-type]
-    mission.slots = [_Slot(k, Slow(k), None) for k in range(3)]  # type: ignore[arg-type]
+    mission.slots = [_Slot(k, Slow(k)) for k in range(3)]  # type: ignore[arg-type]
     command = asyncio.create_task(mission._operator_command("hold", "all"))
     for _ in itertools.repeat(None, 100):
         await asyncio.sleep(0.005)

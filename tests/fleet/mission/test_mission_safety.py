@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import time
+from collections.abc import Sequence
 from typing import Any
 
 import pytest
@@ -27,10 +28,13 @@ class Stumbling:
         self.inner.reset()
 
     def act_agent(self, agent: int, obs: torch.Tensor, remaining: torch.Tensor) -> torch.Tensor:
-        if agent == 0:
+        return self.act_agents([agent], obs[None, :], remaining)[0]
+
+    def act_agents(self, agents: Sequence[int], obs: torch.Tensor, remaining: torch.Tensor) -> torch.Tensor:
+        if 0 in agents:
             self.calls += 1
             time.sleep(self.pauses_s.get(self.calls, 0.0))
-        return self.inner.act_agent(agent, obs, remaining)
+        return self.inner.act_agents(agents, obs, remaining)
 
 
 @pytest.mark.slow

@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fleet.mission.shield import ShieldConfig, braking_speed_mps, predict_peers, shield_setpoint, vehicle_limits
+from fleet.mission.shield import (
+    ShieldConfig,
+    braking_speed_mps,
+    predict_peers,
+    shield_setpoint,
+    shield_setpoints,
+    vehicle_limits,
+)
 
 CONFIG = ShieldConfig(field_size_m=200.0, safe_distance_m=5.0, brake_accel_mps2=4.0, geofence_margin_m=2.0,
                       response_time_s=0.0)
@@ -168,3 +175,35 @@ def test_an_unheard_peer_is_a_growing_bubble_along_its_way_home() -> None:
     r = shield_setpoint(np.array([50.0, 103.0]), np.zeros(2), lost.xy_m, lost.velocity_mps, False, CONFIG,
                         peers_to_xy_m=lost.to_xy_m, peers_radius_m=lost.radius_m)
     assert r.velocity_xy_mps[1] > 0.0 and r.intervention == "separation"
+
+
+def test_shield_setpoints_of_a_group_are_each_vehicles_own_against_the_others() -> None:
+    """One pass over M vehicles (each one's own row left out of the peers) gives, bit for bit,
+    what `shield_setpoint` gives each against the others alone: random crowds near the fence
+    and in a scrum, with lost peers' bubbles along their way home."""
+    rng = np.random.default_rng(7)
+    seen: dict[str | None, int] = {}
+    for trial in range(300):
+        k = int(rng.integers(1, 20))
+        spread = (-3.0, 203.0) if trial % 2 else (90.0, 110.0)
+        xy = rng.uniform(*spread, (k, 2))
+        velocity = rng.normal(0.0, 6.0, (k, 2))
+        silent = rng.uniform(size=k) < 0.3
+        peers = predict_peers(xy, velocity, np.where(silent, rng.uniform(1.0, 4.0, k), 0.05), rng.uniform(0.0, 200.0, (k, 2)),
+                              1.0, rng.uniform(size=k) < 0.5, 3.0)
+        desired = rng.normal(0.0, 8.0, (k, 2))
+        left = rng.uniform(size=k) < 0.1
+        age = rng.uniform(0.0, 0.3, k)
+        # Members: a random subset in order, as a phase group is; one without a row of its own.
+        members = np.sort(rng.permutation(k)[: rng.integers(1, k + 1)])
+        rows = np.where(rng.uniform(size=len(members)) < 0.1, -1, members)
+        group = shield_setpoints(xy[members], desired[members], peers, rows, left[members], LAGGED, age[members])
+        for i, (m, row) in enumerate(zip(members, rows, strict=True)):
+            def others(a: np.ndarray, row: int = int(row)) -> np.ndarray:
+                return a if row < 0 else np.delete(a, row, 0)
+            one = shield_setpoint(xy[m], desired[m], others(peers.xy_m), others(peers.velocity_mps), bool(left[m]),
+                                  LAGGED, float(age[m]), others(peers.to_xy_m), others(peers.radius_m))
+            assert one.velocity_xy_mps == tuple(group.velocity_xy_mps[i].tolist())
+            assert (one.intervention, one.safety_flag) == (group.intervention[i], bool(group.safety_flag[i]))
+            seen[one.intervention] = seen.get(one.intervention, 0) + 1
+    assert min(seen.get(reason, 0) for reason in ("separation", "geofence", None)) > 50, seen
