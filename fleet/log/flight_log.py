@@ -462,7 +462,9 @@ class FlightLog:
         if not self._ready():
             return
         index = _DIRECTIONS.get(direction)  # type: ignore[call-overload]
-        if index is None or not isinstance(vehicle, numbers.Integral) or not 0 <= vehicle < self._num_uavs:
+        # `type(...) is int` first: the ABC check costs more than the rest of this call.
+        if index is None or not (type(vehicle) is int or isinstance(vehicle, numbers.Integral)) \
+                or not 0 <= vehicle < self._num_uavs:
             raise ValueError(f"MAVLink frame for vehicle {vehicle!r} direction {direction!r}: expected a UAV index "
                              f"0..{self._num_uavs - 1} and 'rx' or 'tx'")
         self._batch.append(("m", self._clock(), int(vehicle), index, bytes(frame), time_s))

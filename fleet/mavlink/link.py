@@ -36,6 +36,11 @@ from urllib.parse import urlsplit
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+try:  # pymavlink's own fast path (a dependency of ours): its class wrapper costs more than the CRC
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except ImportError:  # pragma: no cover - only without the fastcrc dependency
+    _mcrf4xx = None
+
 from sim.clock import ScaledClock
 
 GCS_SYSTEM_ID = 255
@@ -192,12 +197,17 @@ def _plan(msgid: int) -> _Plan | None:
 _PLANS: dict[int, _Plan | None] = {msgid: _plan(msgid) for msgid in mavlink.mavlink_map}
 
 
+def crc16(data: bytes) -> int:
+    """CRC-16/MCRF4XX (X.25) of `data` from the initial 0xFFFF, as MAVLink frames carry it."""
+    return _mcrf4xx(data, 0xFFFF) if _mcrf4xx is not None else mavlink.x25crc(data).crc
+
+
 def frame_crc_ok(frame: bytes, msgid: int) -> bool:
     """Whether a whole frame of a known id carries its right CRC-16/MCRF4XX (X.25) checksum: over
     the header after the magic byte, the payload and the id's CRC extra (MAVLink 2 spec, "CRC")."""
     end = len(frame) - (2 + (13 if frame[0] == MAVLINK2_MAGIC and frame[2] & MAVLINK2_SIGNED else 0))
     extra = bytes((mavlink.mavlink_map[msgid].crc_extra,))
-    return mavlink.x25crc(frame[1:end] + extra).crc == frame[end] | frame[end + 1] << 8
+    return crc16(frame[1:end] + extra) == frame[end] | frame[end + 1] << 8
 
 
 def decode_frame(decoder: Any, frame: bytes, msgid: int) -> Any:
@@ -215,7 +225,7 @@ def decode_frame(decoder: Any, frame: bytes, msgid: int) -> Any:
     msgtype, unpacker, extra, order = plan
     end = len(frame) - 2
     crc = frame[end] | frame[end + 1] << 8
-    if mavlink.x25crc(frame[1:end] + extra).crc != crc:
+    if crc16(frame[1:end] + extra) != crc:
         raise mavlink.MAVError(f"invalid MAVLink CRC in msgID {msgid}")
     payload = frame[10:end]
     missing = unpacker.size - len(payload)
