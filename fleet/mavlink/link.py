@@ -39,7 +39,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 try:  # pymavlink's own fast path (a dependency of ours): its class wrapper costs more than the CRC
     from fastcrc.crc16 import mcrf4xx as _mcrf4xx
 except ImportError:  # pragma: no cover - only without the fastcrc dependency
-    _mcrf4xx = None
+    _mcrf4xx = None  # type: ignore[assignment]
 
 from sim.clock import ScaledClock
 
