@@ -340,9 +340,12 @@ class ArduPilot(Autopilot):
         return self.mode_request(mode).custom_mode
 
     def streams_hz(self) -> dict[int, float]:
-        """ArduPilot sends little unasked: request everything, plus its EKF report."""
+        """ArduPilot sends little unasked: request everything, plus its EKF report, but not
+        ALTITUDE, which ArduCopter has no stream for (GCS_Common.cpp's ap_message map; SITL
+        answers "DENIED (No ap_message for mavlink id (141))")."""
         streams = dict(BASE_STREAMS_HZ)
         streams[mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT] = 2.0
+        del streams[mavlink.MAVLINK_MSG_ID_ALTITUDE]
         return streams
 
     def not_armable_reason(self, t: Telemetry) -> str | None:

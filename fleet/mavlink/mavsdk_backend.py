@@ -296,6 +296,12 @@ class MavsdkVehicle(Vehicle):
                 await self.clock.sleep(1.0)
 
     async def request_streams(self) -> list[str]:
+        """The dialect's telemetry rates (`Autopilot.streams_hz`, as the pymavlink backend sets
+        them) as SET_MESSAGE_INTERVAL through MavlinkDirect, after MAVSDK's own position and
+        velocity rates: ArduCopter streams nothing on a link until asked (GCS_Common.cpp's
+        streams start at rate 0 on SITL's TCP ports), and MAVSDK asks it for none of GPS_RAW_INT,
+        SYS_STATUS, BATTERY_STATUS or EKF_STATUS_REPORT, which preflight reads. Returns the
+        refusals, one line each."""
         refused = []
         t = self._telemetry
         for label, call in (("position rate", lambda: t.set_rate_position(20.0)),
@@ -304,27 +310,39 @@ class MavsdkVehicle(Vehicle):
                 await self._call(label, call, retries=0)
             except CommandError as exc:
                 refused.append(str(exc))
+        for message_id, rate_hz in self.autopilot.streams_hz().items():
+            try:
+                await self._command_long(f"set interval of message {message_id}", 511,
+                                         (float(message_id), 1e6 / rate_hz), retries=0)
+            except CommandError as exc:
+                refused.append(str(exc))
         return refused
+
+    async def _command_long(self, label: str, command: int, params: tuple[float, ...], retries: int = 2) -> None:
+        """COMMAND_LONG `command` with `params` (param1, param2, …; the rest 0) through
+        MavlinkDirect, for what MAVSDK's plugins have no call for; CommandError unless ACCEPTED."""
+        from mavsdk.plugins.mavlink_direct import MavlinkMessage
+
+        padded = (*params, *(0.0,) * (7 - len(params)))
+        fields = {"target_system": self.system_id, "target_component": 1, "command": command, "confirmation": 0,
+                  **{f"param{i + 1}": value for i, value in enumerate(padded)}}
+        message = MavlinkMessage("COMMAND_LONG", 0, 0, self.system_id, 1, json.dumps(fields))
+        result: list[int] = []
+
+        async def send() -> None:
+            ack = await self._direct.send_command(message)
+            result.append(int(json.loads(ack.fields_json).get("result", -1)))
+
+        await self._call(label, send, retries=retries)
+        if result[-1] != 0:
+            raise CommandError(self.name, label, f"MAV_RESULT {result[-1]}")
 
     async def set_mode(self, mode: str) -> None:
         """DO_SET_MODE in the dialect's encoding, through MavlinkDirect (MAVSDK's Action plugin
         has no call for GUIDED); CommandError unless ACCEPTED."""
-        from mavsdk.plugins.mavlink_direct import MavlinkMessage
-
         r = self.autopilot.mode_request(mode)
-        fields = {"target_system": self.system_id, "target_component": 1, "command": 176, "confirmation": 0,
-                  "param1": float(r.base_mode), "param2": float(r.custom_mode), "param3": float(r.custom_sub_mode),
-                  "param4": 0.0, "param5": 0.0, "param6": 0.0, "param7": 0.0}
-        command = MavlinkMessage("COMMAND_LONG", 0, 0, self.system_id, 1, json.dumps(fields))
-        result: list[int] = []
-
-        async def send() -> None:
-            ack = await self._direct.send_command(command)
-            result.append(int(json.loads(ack.fields_json).get("result", -1)))
-
-        await self._call(f"set mode {mode}", send)
-        if result[-1] != 0:
-            raise CommandError(self.name, f"set mode {mode}", f"MAV_RESULT {result[-1]}")
+        await self._command_long(f"set mode {mode}", 176, (float(r.base_mode), float(r.custom_mode),
+                                                           float(r.custom_sub_mode)))
         self.state.mode = mode
 
     async def arm(self) -> None:

@@ -181,3 +181,26 @@ async def test_real_mavsdk_arms_an_ardupilot_mock_booted_in_stabilize(benchmark:
             assert await vehicle.read_param("WPNAV_ACCEL") == 250.0
             rtl_alt = await vehicle.read_param("RTL_ALT")
             assert rtl_alt == 1500 and isinstance(rtl_alt, int)
+
+
+@pytest.mark.slow
+async def test_real_mavsdk_gets_an_ardupilot_mock_through_preflight(benchmark: Scenario) -> None:
+    """ArduCopter streams nothing on a link until asked, and MAVSDK asks for no GPS, battery or
+    EKF report: without the dialect's SET_MESSAGE_INTERVALs every check failed for 60 s against
+    real ArduCopter SITL (and this mock). With them preflight passes."""
+    from fleet.mission.config import MissionConfig
+    from fleet.mission.preflight import preflight_failures
+
+    clock = ScaledClock(4.0)
+    base = free_base_port(1)
+    async with MockFleet(benchmark, autopilot="ardupilot", base_port=base, clock=clock, num_vehicles=1):
+        async with MavsdkFleet(udpin_urls("127.0.0.1", base, 1), FRAME, clock) as fleet:
+            vehicle = (await fleet.discover({1: "uav0"}, 20.0))[1]
+            refused = await vehicle.request_streams()
+            assert refused == []
+            failures = preflight_failures(vehicle, benchmark, MissionConfig(), clock.now())
+            deadline = clock.now() + 30.0
+            while failures and clock.now() < deadline:
+                await clock.sleep(0.5)
+                failures = preflight_failures(vehicle, benchmark, MissionConfig(), clock.now())
+            assert failures == []
