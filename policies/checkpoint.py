@@ -224,8 +224,12 @@ def policy_from_file(path: str | Path, scenario: Scenario) -> LearnedPolicy:
     payload = read_checkpoint(path)
     check_shape(payload, scenario, str(path))
     actors = build_actors(payload, str(path))
+    dynamics = recorded_dynamics(payload)
+    # The response it was trained for is part of its identity: two checkpoints of one
+    # scenario differ by it, and logs and summaries name the policy by this string.
+    suffix = "" if dynamics.is_ideal else f"-{dynamics.model}"
     return LearnedPolicy(
-        name=f"{payload['algorithm']}:{payload['scenario'].get('name', '?')}",
+        name=f"{payload['algorithm']}:{payload['scenario'].get('name', '?')}{suffix}",
         actors=actors,
         algorithm=str(payload["algorithm"]),
         preset=str(payload.get("preset", "custom")),

@@ -136,7 +136,9 @@ def test_every_shipped_default_collects_everything_on_its_scenario(name: str, dy
     scenario = with_dynamics(load_scenario(REPO_ROOT / "scenarios" / f"{name}.toml"), dynamics)
     policy = load_policy("default", scenario)
     assert policy_identity(policy)["algorithm"] == "matrs"
-    assert policy_identity(policy)["file"].endswith(f"matrs-{name}{'' if dynamics == 'ideal' else '-' + dynamics}.pt")
+    suffix = "" if dynamics == "ideal" else f"-{dynamics}"
+    assert policy_identity(policy)["file"].endswith(f"matrs-{name}{suffix}.pt")
+    assert policy.name == f"matrs:{name}{suffix}"  # what logs and summaries call it
     result = evaluate(scenario, policy)
     assert result.collection_rate == pytest.approx(1.0)
     assert result.completion_steps is not None and result.completion_steps < scenario.max_steps
