@@ -47,6 +47,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from policies.checkpoint import read_checkpoint, recorded_dynamics
 from policies.config import config_from_dict, make_config
 from policies.sweep import RunFolder, _spread, markdown_table, read_summary, variant_name, write_results
 from sim.scenario import Scenario, load_scenario
@@ -203,6 +204,12 @@ def plain_run(run_dir: Path) -> RunFolder | None:
     except ValueError:
         preset = asdict(config)  # a preset this version does not know: name it as recorded
     axes = {k: v for k, v in asdict(config).items() if k not in NOT_VARIANT and v != preset[k]}
+    # The response it trained (and was evaluated) on is part of the variant: runs on px4 and
+    # ardupilot are not seeds of one another, nor comparable with the paper's ideal model.
+    best = run_dir / "best.pt"
+    dynamics = recorded_dynamics(read_checkpoint(best)).model if best.exists() else "ideal"
+    if dynamics != "ideal":
+        axes = {"dynamics": dynamics, **axes}
     return RunFolder(run_dir, run_dir.name, variant_name(config.algorithm, config.preset, axes), summary["scenario"], config)
 
 
