@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import signal
 import sys
 from collections.abc import Callable, Sequence
 from typing import NoReturn
@@ -225,6 +226,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # Ctrl-C (SIGINT) is how every verb is stopped cleanly (hold, land, save, exit 130), so it
+    # must raise KeyboardInterrupt even when we were started with SIGINT ignored, as a shell
+    # does for a job it runs in the background (`agrifleet fly … &` in a script, then kill -INT).
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         return int(args.handler(args) or EXIT_OK)
     except KeyboardInterrupt:

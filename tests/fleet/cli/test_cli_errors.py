@@ -279,10 +279,18 @@ def test_second_ctrl_c_quits_at_once_without_traceback(tmp_path: Path) -> None:
     assert "Traceback" not in replay.stderr, replay.stderr
 
 
-def test_ctrl_c_stops_mock_cleanly() -> None:
+def _ignore_sigint() -> None:
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+@pytest.mark.parametrize("inherited", ["default", "ignored"])
+def test_ctrl_c_stops_mock_cleanly(inherited: str) -> None:
+    """Also when started with SIGINT ignored, as a shell starts a background job (`… &`):
+    the CLI restores Ctrl-C, which every verb's clean stop depends on."""
     base = free_base_port(3)
     proc = subprocess.Popen([*AGRIFLEET, "mock", BENCHMARK, "--speedup", "5", "--base-port", str(base)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT,
+                            preexec_fn=_ignore_sigint if inherited == "ignored" else None)
     assert proc.stdout is not None
     assert "Ctrl-C stops" in proc.stdout.readline()
     proc.send_signal(signal.SIGINT)
