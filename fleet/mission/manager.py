@@ -219,7 +219,7 @@ class Mission:
             self.recorder.event("connected", f"system id {sid}, {vehicle.autopilot.name}", k)
             self.recorder.status(k, "online")
         self.slots.sort(key=lambda slot: slot.k)
-        self.controller = FleetController(self.scenario, self.policy, self.frame, self.shield)
+        self.controller.shield = self.shield  # the brake the firmware's limits gave, above
         self._warm_up_policy()
         command_task = asyncio.create_task(self._serve_commands(), name="mqtt-commands")
         try:
@@ -632,12 +632,7 @@ class Mission:
         vehicle (stalled, frozen), one batched decision for the rest, send, record."""
         now = self.clock.now()
         lateness_s = max(now - deadline, 0.0)
-        states = [slot.vehicle.state for slot in group]
-        ks = np.array([slot.k for slot in group])
-        xy = np.array([s.xy_m for s in states], dtype=np.float64).reshape(-1, 2)
-        scores = self.ledger.score_many(ks, xy, [s.speed_mps for s in states])
-        collected = self.ledger.collected_kn[ks]
-        observation = self.controller.observation(ks, xy, collected)
+        xy, collected, scores, observation = self._score(group)
         action = np.zeros((len(group), 2))
         # What each record says: 'stalled' for all where the tick started too late for a decision.
         outcome: list[tuple[ShieldAction | LoopFallback | None, bool]] = [("stalled", True)] * len(group)
@@ -662,6 +657,16 @@ class Mission:
                     self.controller.commit(decisions)
         for i, slot in enumerate(group):
             self._record(slot, step, now, lateness_s, scores[i], observation[i], action[i], *outcome[i])
+
+    def _score(self, group: list[_Slot]) -> tuple[np.ndarray, np.ndarray, list[TickScore], np.ndarray]:
+        """Score the members' ticks at their measured states (in order of k): their positions
+        [M, 2], D_kn after this tick [M, N], the scores, and the observations that follow."""
+        states = [slot.vehicle.state for slot in group]
+        ks = np.array([slot.k for slot in group])
+        xy = np.array([s.xy_m for s in states], dtype=np.float64).reshape(-1, 2)
+        scores = self.ledger.score_many(ks, xy, [s.speed_mps for s in states])
+        collected = self.ledger.collected_kn[ks]
+        return xy, collected, scores, self.controller.observation(ks, xy, collected)
 
     def _decide(self, members: list[_Slot], xy: np.ndarray, collected_kn: np.ndarray, now: float) -> Decisions:
         """One decision for `members` against the peer snapshot (each one's own row left out)."""
@@ -691,11 +696,7 @@ class Mission:
         """A slot the loop woke too late for: each member scored at its measured state, as the
         last setpoint held ('stale'), so that energy and collection are not under-counted."""
         now = self.clock.now()
-        states = [slot.vehicle.state for slot in group]
-        ks = np.array([slot.k for slot in group])
-        xy = np.array([s.xy_m for s in states], dtype=np.float64).reshape(-1, 2)
-        scores = self.ledger.score_many(ks, xy, [s.speed_mps for s in states])
-        observation = self.controller.observation(ks, xy, self.ledger.collected_kn[ks])
+        _, _, scores, observation = self._score(group)
         for i, slot in enumerate(group):
             self._record(slot, step, now, max(now - deadline, 0.0), scores[i], observation[i], (0.0, 0.0), "stale", True)
 
