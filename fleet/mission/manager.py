@@ -63,7 +63,7 @@ from fleet.mission.controller import Decisions, FleetController, altitude_hold_d
 from fleet.mission.preflight import PreflightError, preflight_failures
 from fleet.mission.recorder import Recorder
 from fleet.mission.scoring import MissionLedger, TickScore
-from fleet.mission.shield import PeerPrediction, ShieldConfig, predict_peers, vehicle_limits
+from fleet.mission.shield import LateLoopEnvelope, PeerPrediction, ShieldConfig, predict_peers, vehicle_limits
 from fleet.records.records import (
     LoopFallback,
     MissionEvent,
@@ -171,6 +171,8 @@ class Mission:
         self.slots: list[_Slot] = []
         self.controller = FleetController(scenario, policy, self.frame, self.shield)
         self._snapshot: tuple[float, PeerPrediction, dict[int, int]] | None = None
+        self._late_loop = LateLoopEnvelope()
+        self._last_tick_s: dict[int, float] = {}  # per phase group (its first k): when it last ticked
         self._stop = asyncio.Event()
         self._stop_reason: tuple[str, str] | None = None
         self._interrupted = False
@@ -632,6 +634,10 @@ class Mission:
         vehicle (stalled, frozen), one batched decision for the rest, send, record."""
         now = self.clock.now()
         lateness_s = max(now - deadline, 0.0)
+        previous = self._last_tick_s.get(group[0].k)
+        if previous is not None:
+            self._late_loop.observe(now, now - previous - self.scenario.step_s)
+        self._last_tick_s[group[0].k] = now
         xy, collected, scores, observation = self._score(group)
         action = np.zeros((len(group), 2))
         # What each record says: 'stalled' for all where the tick started too late for a decision.
@@ -672,7 +678,8 @@ class Mission:
         """One decision for `members` against the peer snapshot (each one's own row left out)."""
         peers, index = self._fleet_snapshot()
         states = [slot.vehicle.state for slot in members]
-        ages = np.array([now - s.position_time_s for s in states]) + self.config.link_latency_s
+        # The shield's τ per member: the position's age, and how late the loop has been running.
+        ages = np.array([now - s.position_time_s for s in states]) + (self.config.link_latency_s + self._late_loop.value(now))
         return self.controller.decide(np.array([slot.k for slot in members]), xy,
                                       [s.relative_altitude_m for s in states], self.ledger.remaining_bits,
                                       collected_kn, peers, np.array([index.get(slot.k, -1) for slot in members]), ages)

@@ -11,7 +11,8 @@ stop before it; where d < 0 (already inside the margin) f pushes it back out at 
 a and τ are what the vehicle can really do (`vehicle_limits`): the weakest of the firmware's
 acceleration limit as read from it (ArduCopter's GUIDED: WPNAV_ACCEL, default 2.5 m/s²) and
 the scenario's `[dynamics]`, and τ = the vehicle's velocity response + one setpoint period + the link latency
-up; the age of the position used (receipt age + latency down) is added per call.
+up; the age of the position used (receipt age + latency down) and how much longer than δt the
+loop has lately left a setpoint in force (`LateLoopEnvelope`: a late loop) are added per call.
 
 - Geofence: the field [0, D]² shrunk by `geofence_margin_m`; per field axis the velocity is
   clipped to [−f(p − m), f(D − m − p)].
@@ -29,6 +30,7 @@ closer than d_safe) or when the shield had to change the setpoint.
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -78,6 +80,37 @@ def vehicle_limits(dynamics: Dynamics, scenario_accel_mps2: float, step_s: float
     fitted = dynamics.dead_time_s + dynamics.lag_order * dynamics.time_constant_s
     response = max([fitted, *(a.velocity_response_s() for a in autopilots)])
     return VehicleLimits(accel, response + step_s + link_latency_s)
+
+
+class LateLoopEnvelope:
+    """How much longer than δt the loop has been leaving a setpoint in force, as the shield
+    must count it. A setpoint holds until the vehicle's next tick; on a loaded machine (or
+    under --speedup, where a real millisecond is several simulated ones) that is late, or whole
+    slots later when the loop skips the ones it woke too late for. The next interval is not
+    known when the setpoint is chosen; its envelope is: the largest excess over δt of the
+    intervals between a group's ticks over the last `window_s` (a monotonic deque, O(1) per
+    tick), added to the braking law's τ. A few milliseconds on an idle machine."""
+
+    def __init__(self, window_s: float = 3.0) -> None:
+        self.window_s = window_s
+        self._seen: deque[tuple[float, float]] = deque()  # (time, excess), excess decreasing
+
+    def observe(self, now: float, excess_s: float) -> None:
+        """A tick at `now`, `excess_s` after the previous setpoint's δt ran out."""
+        excess_s = max(excess_s, 0.0)
+        while self._seen and self._seen[-1][1] <= excess_s:
+            self._seen.pop()
+        self._seen.append((now, excess_s))
+        self._expire(now)
+
+    def value(self, now: float) -> float:
+        """The largest excess within the window (0 before any tick)."""
+        self._expire(now)
+        return self._seen[0][1] if self._seen else 0.0
+
+    def _expire(self, now: float) -> None:
+        while self._seen and self._seen[0][0] < now - self.window_s:
+            self._seen.popleft()
 
 
 @dataclass(frozen=True)

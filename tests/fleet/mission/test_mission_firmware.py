@@ -38,9 +38,9 @@ CONFIG = MissionConfig(landing="land")
 async def fly(
     scenario: Scenario, policy: Any, autopilot: str = "px4", prepare: Callable[[MockFleet], None] | None = None,
     config: MissionConfig = CONFIG, faults: dict[int, Faults] | None = None,
-    during: Callable[[Mission, MockFleet, ScaledClock], Any] | None = None,
+    during: Callable[[Mission, MockFleet, ScaledClock], Any] | None = None, speedup: float = SPEEDUP,
 ) -> tuple[MissionResult, MockFleet]:
-    clock = ScaledClock(SPEEDUP)
+    clock = ScaledClock(speedup)
     base = free_base_port(scenario.num_uavs)
     async with MockFleet(scenario, autopilot=autopilot, base_port=base, clock=clock, faults=faults) as mocks:
         if prepare is not None:
@@ -210,7 +210,11 @@ async def test_shield_holds_on_ardupilot_limits_measured_from_the_mock(benchmark
 
     faults = {k: Faults(latency_s=latency_s) for k in range(3)} if latency_s else None
     config = dataclasses.replace(CONFIG, link_latency_s=max(latency_s, CONFIG.link_latency_s))
-    result, _ = await fly(scenario, HeadOn(), autopilot="ardupilot", prepare=prepare, faults=faults, config=config)
+    # Half the other tests' speedup: a real millisecond the loop waits for a core is four
+    # simulated ones here, not eight (the shield counts the loop's lateness, but a test of its
+    # margins should not be a test of the machine's load).
+    result, _ = await fly(scenario, HeadOn(), autopilot="ardupilot", prepare=prepare, faults=faults, config=config,
+                          speedup=SPEEDUP / 2)
     size, d_safe = scenario.field_size_m, scenario.flight.safe_distance_m
     every = np.concatenate([np.asarray(t).reshape(-1, 2) for t in tracks])
     assert every.min() >= 0.0 and every.max() <= size, (every.min(), every.max())

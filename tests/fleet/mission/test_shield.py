@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from fleet.mission.shield import (
+    LateLoopEnvelope,
     ShieldConfig,
     braking_speed_mps,
     predict_peers,
@@ -207,3 +208,30 @@ def test_shield_setpoints_of_a_group_are_each_vehicles_own_against_the_others() 
             assert (one.intervention, one.safety_flag) == (group.intervention[i], bool(group.safety_flag[i]))
             seen[one.intervention] = seen.get(one.intervention, 0) + 1
     assert min(seen.get(reason, 0) for reason in ("separation", "geofence", None)) > 50, seen
+
+
+def test_late_loop_envelope_is_the_largest_recent_excess() -> None:
+    """A setpoint holds until the next tick: the shield counts how much longer than δt the loop
+    has lately left one in force, over the last window_s, and forgets it after."""
+    envelope = LateLoopEnvelope(window_s=3.0)
+    assert envelope.value(0.0) == 0.0
+    envelope.observe(1.0, 0.002)
+    envelope.observe(1.1, 0.35)   # a slot the loop woke 350 ms late for
+    envelope.observe(1.2, -0.01)  # early is not negative lateness
+    envelope.observe(2.0, 0.05)
+    assert envelope.value(2.0) == 0.35
+    assert envelope.value(4.0) == 0.35    # 1.1 is still within 3 s
+    assert envelope.value(4.2) == 0.05    # the spike aged out; 2.0's excess is the largest left
+    assert envelope.value(5.5) == 0.0
+
+
+def test_a_late_loop_brakes_earlier_at_the_fence() -> None:
+    """The envelope enters τ like a position's age: the same vehicle at the same distance from
+    the fence is allowed less speed towards it while the loop runs late."""
+    config = ShieldConfig(field_size_m=200.0, safe_distance_m=5.0, brake_accel_mps2=2.5, response_time_s=0.7)
+    envelope = LateLoopEnvelope()
+    envelope.observe(10.0, 0.4)
+    def allowed(age_s: float) -> float:
+        return shield_setpoint(np.array([100.0, 185.0]), np.array([0.0, 8.0]), NONE, NONE, False, config, age_s).velocity_xy_mps[1]
+
+    assert allowed(0.2 + envelope.value(10.0)) < allowed(0.2) < 8.0
