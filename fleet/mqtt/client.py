@@ -57,6 +57,11 @@ A command that cannot be carried out (bad JSON, unknown action or vehicle, missi
 retained command) gets `"ok": false` with a message saying what is wrong; `id`, `action`
 and `vehicle` then echo whatever the request had (null when absent).
 
+QoS 1 is "at least once": the broker may deliver a command twice, and an operator's tool may
+publish it again while waiting for the answer. A command runs once per id: a valid command
+whose id was already received (of the last RECENT_COMMAND_IDS) is not run again and gets no
+second reply; the first one's reply answers it. Give every new command a new id.
+
 From a laptop on the same network::
 
     mosquitto_sub -h BROKER -v -t 'fleet/#'
@@ -77,7 +82,7 @@ import os
 import secrets
 import sys
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import AsyncIterator, Callable, Iterable, Mapping
 from dataclasses import dataclass
 from types import TracebackType
@@ -127,6 +132,8 @@ BROKER_TIMEOUT_S = 5.0
 """How long a connect, subscribe or QoS 1 acknowledgement may take before the connection
 counts as lost."""
 MAX_PENDING_COMMANDS = 64
+RECENT_COMMAND_IDS = 1024
+"""How many received command ids are remembered, so that a redelivered command runs once."""
 """Commands not yet taken by the manager; beyond this an operator is told the manager is busy."""
 
 
@@ -214,6 +221,7 @@ class MqttTelemetry:
         self._connected = asyncio.Event()
         self._closing = asyncio.Event()
         self._commands: asyncio.Queue[Command | None] = asyncio.Queue()
+        self._received_ids: OrderedDict[str, None] = OrderedDict()
         self._runner: asyncio.Task[None] | None = None
 
         self._published = 0
@@ -376,6 +384,12 @@ class MqttTelemetry:
         except OperatorCommandError as exc:
             self._queue_reply(rejection_reply(exc))
             return
+        if command.id in self._received_ids:
+            self._say(f"MQTT command {command.id!r} received again (a QoS 1 redelivery or a repeat): it runs once")
+            return
+        self._received_ids[command.id] = None
+        if len(self._received_ids) > RECENT_COMMAND_IDS:
+            self._received_ids.popitem(last=False)
         self._commands.put_nowait(command)
 
     # --- the queues -------------------------------------------------------------------

@@ -79,9 +79,12 @@ async def test_mqtt_land_command_takes_one_vehicle_out_and_is_answered(benchmark
         async with aiomqtt.Client(mqtt_broker.host, mqtt_broker.port) as client:
             await client.subscribe(f"{prefix}/cmd/reply", qos=1)
             await client.subscribe(f"{prefix}/mission/progress", qos=1)
+            sent = False
             async for message in client.messages:
                 if message.topic.matches(f"{prefix}/mission/progress"):
-                    if json.loads(bytes(message.payload))["step"] >= 50:
+                    # Once: on a loaded machine more progress arrives before the reply does.
+                    if json.loads(bytes(message.payload))["step"] >= 50 and not sent:
+                        sent = True
                         await client.publish(f"{prefix}/cmd", json.dumps(
                             {"id": "op-1", "action": "land", "vehicle": "uav2"}), qos=1)
                 else:

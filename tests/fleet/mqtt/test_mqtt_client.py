@@ -222,6 +222,31 @@ async def test_land_command_reaches_the_manager_and_its_reply_carries_the_id(mqt
     assert received == [Command("op-1", "land", "uav1"), Command("op-2", "hold", None)]
 
 
+async def test_a_command_received_twice_runs_once_and_is_answered_once(mqtt_broker, prefix: str) -> None:
+    """QoS 1 is at least once, and an operator's tool may publish again while it waits: one id, one run."""
+    replies_topic = f"{prefix}/cmd/reply"
+    said: list[str] = []
+    async with recording(mqtt_broker.host, mqtt_broker.port, replies_topic) as replies:
+        async with MqttTelemetry(mqtt_broker.url, prefix=prefix, vehicles=VEHICLES, logger=said.append) as mqtt:
+            assert await mqtt.wait_connected(5.0)
+            received: list[Command] = []
+
+            async def manager() -> None:
+                async for command in mqtt.commands():
+                    received.append(command)
+                    await mqtt.reply(command, True, f"{command.vehicle} {command.action}")
+
+            consumer = asyncio.create_task(manager())
+            for _ in range(3):
+                await replies.client.publish(f"{prefix}/cmd", b'{"id": "op-7", "action": "land", "vehicle": "uav1"}', qos=1)
+            await replies.client.publish(f"{prefix}/cmd", b'{"id": "op-8", "action": "land", "vehicle": "uav1"}', qos=1)
+            await replies.wait_for(lambda m: json.loads(m.payload)["id"] == "op-8")
+        await asyncio.wait_for(consumer, 5.0)
+    assert received == [Command("op-7", "land", "uav1"), Command("op-8", "land", "uav1")]
+    assert [json.loads(m.payload)["id"] for m in replies.messages] == ["op-7", "op-8"]
+    assert sum("'op-7' received again" in line for line in said) == 2
+
+
 async def test_malformed_commands_are_answered_not_ok_and_never_reach_the_manager(mqtt_broker, prefix: str) -> None:
     cmd_topic = f"{prefix}/cmd"
     async with aiomqtt.Client(mqtt_broker.host, mqtt_broker.port) as operator:
