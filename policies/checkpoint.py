@@ -315,6 +315,8 @@ def ship_run(run_dir: str | Path, name: str | None = None) -> Path:
     dynamics = recorded_dynamics(payload)
     suffix = "" if dynamics.is_ideal else f"-{dynamics.model}"
     name = name or f"{summary['algorithm']}-{summary['scenario']}{suffix}"
+    # Read before exporting: a fine-tuned run usually replaces the very checkpoint it started from.
+    start = _lineage(Path(init)) if (init := payload["config"].get("init_checkpoint")) else None
     destination = export_actor(run / "best.pt", PRETRAINED_DIR / f"{name}.pt")
     best, solved = summary.get("best") or {}, summary.get("first_solved") or {}
     sidecar = {
@@ -333,5 +335,28 @@ def ship_run(run_dir: str | Path, name: str | None = None) -> Path:
         "wall_s_total": summary["wall_s"],
         "sha256": file_sha256(destination),
     }
+    if start is not None:
+        # The checkpoint's whole making: the start's training, then this run's, counted on.
+        episodes, wall = start["episodes_trained"], start["wall_s_total"]
+        sidecar |= {
+            "fine_tuned_from": start,
+            "first_100_percent": start.get("first_100_percent") or sidecar["first_100_percent"],
+            "best_at_episode": episodes + int(best.get("episode") or 0),
+            "best_at_wall_s": round(wall + float(best.get("wall_s") or 0.0), 2),
+            "episodes_trained": episodes + summary["episodes"],
+            "wall_s_total": round(wall + summary["wall_s"], 1),
+        }
     destination.with_suffix(".json").write_text(json.dumps(sidecar, indent=2) + "\n")
     return destination
+
+
+def _lineage(init: Path) -> dict[str, Any]:
+    """What a fine-tuned run started from: its file, sha256 and (from its sidecar, where it
+    has one) how it was made."""
+    start: dict[str, Any] = {"checkpoint": init.stem, "sha256": file_sha256(init), "episodes_trained": 0, "wall_s_total": 0.0}
+    sidecar = init.with_suffix(".json")
+    if sidecar.is_file():
+        made = json.loads(sidecar.read_text())
+        start |= {key: made[key] for key in ("preset", "seed", "dynamics", "completion_steps", "first_100_percent",
+                                             "episodes_trained", "wall_s_total") if key in made}
+    return start

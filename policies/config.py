@@ -104,6 +104,10 @@ class TrainConfig:
     """Clip of MATD3's target policy smoothing noise."""
     eval_every_episodes: int = 20
     """Deterministic evaluation period, in finished training episodes."""
+    init_checkpoint: str = ""
+    """Warm start: a checkpoint whose actors the run starts from (same algorithm family, K, N
+    and actor width; "" = from scratch). Its first evaluation is at episode 0, so `best.pt`
+    starts at what the checkpoint flies on this scenario's response and can only improve."""
     stop_after_solved_episodes: int = -1
     """Stop this many episodes after the first 100 % deterministic evaluation (−1 = never stop early)."""
     log_every_updates: int = 500

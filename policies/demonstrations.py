@@ -1,5 +1,10 @@
 """Demonstrations: the classical planner's own transitions, in the learners' replay format.
 
+A fine-tuned run (`--init`) is demonstrated by the policy it starts from instead, flown on the
+run's own response: the demonstrations are then its own behaviour, and the BC term anchors the
+actors to where they started while the fresh critics learn (rather than pulling them back
+to the planner, which they had already passed).
+
 The planner (`policies.planner.policy.PlannerPolicy`) is a policy already, so its flights
 are offline data for the learners (RLPD, Ball et al., 2023). `record_demonstrations` flies
 it through E copies of the batched env (`sim.make_env`) exactly as the trainer steps its
@@ -15,6 +20,7 @@ import math
 import torch
 
 import sim
+from policies.base import Policy
 from policies.buffer import ReplayBuffer
 from policies.planner.policy import PlannerPolicy
 from sim.scenario import Scenario
@@ -32,15 +38,16 @@ def record_demonstrations(
     num_envs: int = 1,
     seed: int = 0,
     start_jitter_m: float = 0.0,
+    demonstrator: Policy | None = None,
 ) -> int:
-    """Fly the planner until `episodes` episodes have finished, adding every step's E
+    """Fly the planner (or `demonstrator`) until `episodes` episodes have finished, adding every step's E
     transitions to `buffer` (on the buffer's device); returns the transitions added.
 
     `env.reset(seed)` then the stored actions, step by step, reproduce the stored rows. With
     no start jitter the E copies fly the same episode, so E > 1 pays only with jitter.
     """
     _check_episodes(episodes)
-    planner = PlannerPolicy(scenario)
+    planner = demonstrator if demonstrator is not None else PlannerPolicy(scenario)
     planner.reset()
     env = sim.make_env(scenario, num_envs=num_envs, device=buffer.device, start_jitter_m=start_jitter_m)
     obs = env.reset(seed)
@@ -64,11 +71,13 @@ def demonstration_buffer(
     seed: int = 0,
     start_jitter_m: float = 0.0,
     device: str | torch.device = "cpu",
+    demonstrator: Policy | None = None,
 ) -> ReplayBuffer:
-    """A replay buffer holding `episodes` planner episodes (and the partial ones flown beside them)."""
+    """A replay buffer holding `episodes` planner (or `demonstrator`) episodes (and the partial ones flown beside them)."""
     _check_episodes(episodes)
     # Every copy finishes an episode at least every T_max steps, so this many rows always suffice.
     capacity = num_envs * math.ceil(episodes / num_envs) * scenario.max_steps
     buffer = ReplayBuffer(capacity, scenario.num_uavs, scenario.obs_dim, device=device)
-    record_demonstrations(scenario, episodes, buffer, num_envs=num_envs, seed=seed, start_jitter_m=start_jitter_m)
+    record_demonstrations(scenario, episodes, buffer, num_envs=num_envs, seed=seed, start_jitter_m=start_jitter_m,
+                          demonstrator=demonstrator)
     return buffer

@@ -204,6 +204,11 @@ def plain_run(run_dir: Path) -> RunFolder | None:
     except ValueError:
         preset = asdict(config)  # a preset this version does not know: name it as recorded
     axes = {k: v for k, v in asdict(config).items() if k not in NOT_VARIANT and v != preset[k]}
+    if config.init_checkpoint:
+        # A fine-tuned run: named by what it started from; no cloning is what --init implies.
+        for implied in ("init_checkpoint", "bc_pretrain_updates"):
+            axes.pop(implied, None)
+        axes["init"] = Path(config.init_checkpoint).stem
     # The response it trained (and was evaluated) on is part of the variant: runs on px4 and
     # ardupilot are not seeds of one another, nor comparable with the paper's ideal model.
     best = run_dir / "best.pt"

@@ -42,11 +42,16 @@ import torch
 import sim
 from policies.buffer import Batch, ReplayBuffer, mixed_batch
 from policies.checkpoint import (
+    PRETRAINED_DIR,
     CheckpointError,
     LearnedPolicy,
+    actor_kind,
+    check_shape,
+    policy_from_file,
     read_checkpoint,
     recorded_dynamics,
     save_checkpoint,
+    shipped_checkpoints,
     trained_name,
 )
 from policies.config import SAC_CRITICS, TrainConfig, config_from_dict, make_config
@@ -60,6 +65,25 @@ from sim.scenario import Scenario, with_dynamics
 def make_learner(config: TrainConfig, scenario: Scenario, device: torch.device) -> SACLearner | DDPGLearner:
     cls = SACLearner if config.algorithm in SAC_CRITICS else DDPGLearner
     return cls(config.algorithm, config, scenario.num_uavs, scenario.obs_dim, device)
+
+
+def warm_start(learner: SACLearner | DDPGLearner, path: Path, scenario: Scenario, config: TrainConfig) -> None:
+    """Load `path`'s actors into `learner` (fine-tuning a trained policy, e.g. the ideal
+    response's checkpoint on a fitted one); the critics start fresh. Refuses, naming what
+    differs, a checkpoint of another scenario shape, actor kind or width."""
+    payload = read_checkpoint(path)
+    check_shape(payload, scenario, str(path))
+    actor = payload["actor"]
+    want = actor_kind(learner.actors)
+    if actor.get("kind") != want:
+        raise CheckpointError(f"--init {path}: holds {actor.get('kind')} actors ({payload['algorithm']}), "
+                              f"but {config.algorithm} trains {want} ones")
+    if int(actor["width"]) != config.actor_width:
+        raise CheckpointError(f"--init {path}: actor width {actor['width']}, but the {config.preset} preset "
+                              f"trains width {config.actor_width}")
+    learner.actors.load_state_dict(actor["state_dict"])
+    if isinstance(learner, DDPGLearner):
+        learner.target_actors.load_state_dict(actor["state_dict"])
 
 
 def resolve_device(name: str) -> torch.device:
@@ -207,6 +231,8 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
 
     learner = make_learner(config, scenario, dev)
     progress = Progress()
+    if config.init_checkpoint and not resume:
+        warm_start(learner, Path(config.init_checkpoint), scenario, config)
     if resume:
         payload = read_checkpoint(out / "last.pt")
         if "learner" not in payload:
@@ -225,8 +251,10 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
     demos = None
     if config.demo_episodes > 0:
         # RLPD's offline half of every batch: the planner's flights (flown again on --resume, like 𝒟 refilled).
+        # A fine-tuned run is demonstrated by the policy it starts from (policies.demonstrations).
+        demonstrator = policy_from_file(config.init_checkpoint, scenario) if config.init_checkpoint else None
         demos = demonstration_buffer(scenario, config.demo_episodes, num_envs=config.num_envs, seed=config.seed,
-                                     start_jitter_m=config.start_jitter_m, device=dev)
+                                     start_jitter_m=config.start_jitter_m, device=dev, demonstrator=demonstrator)
         if not resume and isinstance(learner, SACLearner):
             for _ in range(config.bc_pretrain_updates):
                 learner.behaviour_clone(demos.sample(config.batch_size))
@@ -251,6 +279,35 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
             progress={"counters": asdict(progress), "best": progress.best, "first_solved": progress.first_solved},
         )
 
+    def evaluate_now() -> None:
+        """Evaluate the actors on the nominal dynamics (whatever the training episodes drew);
+        keep best.pt, the first 100 % and the early stop it sets."""
+        nonlocal stop_at
+        result = evaluate(scenario, policy, episodes=1, seed=config.seed)
+        record = {
+            "episode": progress.episodes,
+            "env_steps": progress.env_steps,
+            "wall_s": round(time.perf_counter() - start_wall, 2),
+            "collection_rate": round(result.collection_rate, 6),
+            "completion_steps": result.completion_steps if result.completion_steps is not None else "",
+            "reward": round(float(result.to_json()["reward"]), 3),
+        }
+        evals.write(record)
+        progress.last_eval = record
+        key = eval_key(result)
+        if key > progress.best_key:
+            progress.best_key = key
+            progress.best = record
+            checkpoint(out / "best.pt", with_learner=False)
+        if result.completion_steps is not None and progress.first_solved is None:
+            progress.first_solved = record
+            if config.stop_after_solved_episodes >= 0:
+                stop_at = min(stop_at, progress.episodes + config.stop_after_solved_episodes)
+        checkpoint(out / "last.pt", with_learner=True)
+        save_learning_curve(out / "metrics.csv", out / "learning_curve.png",
+                            f"{config.algorithm.upper()} on {scenario.name} ({config.preset} preset, seed {config.seed})")
+        _write_summary(out, scenario, config, progress, dev, finished=False)
+
     obs = env.reset(config.seed + progress.episodes)
     returns = torch.zeros(config.num_envs, device=dev)
     warmup_left = 0 if resume else config.warmup_steps
@@ -270,6 +327,8 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
                mininterval=2.0, dynamic_ncols=True, file=sys.stderr)
     with CsvLog(out / "metrics.csv", METRICS_FIELDS) as metrics, CsvLog(out / "eval.csv", EVAL_FIELDS) as evals:
         try:
+            if config.init_checkpoint and progress.episodes == 0 and not resume:
+                evaluate_now()  # the warm start's own figure: what training has to beat
             while progress.episodes < stop_at:
                 if warmup_left > 0:
                     actions = torch.rand(config.num_envs, scenario.num_uavs, 2, device=dev) * 2.0 - 1.0
@@ -328,31 +387,7 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
 
                     if progress.episodes >= next_eval or progress.episodes >= stop_at:
                         next_eval = progress.episodes + config.eval_every_episodes
-                        # The nominal dynamics, whatever the training episodes drew.
-                        result = evaluate(scenario, policy, episodes=1, seed=config.seed)
-                        record = {
-                            "episode": progress.episodes,
-                            "env_steps": progress.env_steps,
-                            "wall_s": round(time.perf_counter() - start_wall, 2),
-                            "collection_rate": round(result.collection_rate, 6),
-                            "completion_steps": result.completion_steps if result.completion_steps is not None else "",
-                            "reward": round(float(result.to_json()["reward"]), 3),
-                        }
-                        evals.write(record)
-                        progress.last_eval = record
-                        key = eval_key(result)
-                        if key > progress.best_key:
-                            progress.best_key = key
-                            progress.best = record
-                            checkpoint(out / "best.pt", with_learner=False)
-                        if result.completion_steps is not None and progress.first_solved is None:
-                            progress.first_solved = record
-                            if config.stop_after_solved_episodes >= 0:
-                                stop_at = min(stop_at, progress.episodes + config.stop_after_solved_episodes)
-                        checkpoint(out / "last.pt", with_learner=True)
-                        save_learning_curve(out / "metrics.csv", out / "learning_curve.png",
-                                            f"{config.algorithm.upper()} on {scenario.name} ({config.preset} preset, seed {config.seed})")
-                        _write_summary(out, scenario, config, progress, dev, finished=False)
+                        evaluate_now()
         except KeyboardInterrupt:
             # Keep what was learned: last.pt at the last finished episode, resumable as is.
             bar.close()
@@ -413,6 +448,17 @@ def dynamics_spread_option(spread: float | None, scenario: Scenario) -> float | 
     return spread
 
 
+def init_checkpoint_path(spec: str) -> Path:
+    """`--init SPEC`: a checkpoint path or a shipped name (e.g. matrs-benchmark-10mb)."""
+    shipped = PRETRAINED_DIR / f"{spec}.pt"
+    if Path(spec).suffix != ".pt" and shipped.is_file():
+        return shipped
+    if not Path(spec).is_file():
+        raise CheckpointError(f"--init {spec}: no such checkpoint file, and not a shipped name "
+                              f"({', '.join(shipped_checkpoints()) or 'none'})")
+    return Path(spec)
+
+
 def cli_main(args: argparse.Namespace) -> int:
     """`agrifleet train SCENARIO --algo A [--preset paper|cpu] [--seed S] [--episodes M] [--out DIR] [--resume DIR]
     [--dynamics px4|ardupilot|FILE] [--dynamics-spread FRACTION]`.
@@ -425,6 +471,8 @@ def cli_main(args: argparse.Namespace) -> int:
         raise argparse.ArgumentTypeError(str(exc)) from None
     scenario = with_dynamics(sim.load_scenario(args.scenario), args.dynamics)
     spread = dynamics_spread_option(getattr(args, "dynamics_spread", None), scenario)
+    if args.resume and getattr(args, "init", None) is not None:
+        raise argparse.ArgumentTypeError("--init with --resume: a resumed run continues from its own last.pt")
     if args.resume:
         out = Path(args.resume)
         payload = read_checkpoint(out / "last.pt")
@@ -449,10 +497,16 @@ def cli_main(args: argparse.Namespace) -> int:
         if args.threads is not None:
             overrides["threads"] = args.threads
         overrides["dynamics_spread"] = spread
+        init = getattr(args, "init", None)
+        if init is not None:
+            # The actors are already what cloning would make them: the demonstrations (if the
+            # preset has any) are their own flights, and the BC term anchors them there.
+            overrides.update(init_checkpoint=str(init_checkpoint_path(init)), bc_pretrain_updates=0)
         config = make_config(args.preset, **overrides)
         # A randomised run gets its own default folder beside the nominal one (…-px4-spread0.3-cpu-s0).
         randomised = f"-spread{config.dynamics_spread:g}" if config.dynamics_spread > 0.0 else ""
-        out = Path(args.out or f"runs/{config.algorithm}-{trained_name(scenario)}{randomised}-{config.preset}-s{config.seed}")
+        warm = f"-from-{Path(config.init_checkpoint).stem}" if config.init_checkpoint else ""
+        out = Path(args.out or f"runs/{config.algorithm}-{trained_name(scenario)}{randomised}{warm}-{config.preset}-s{config.seed}")
         resume = False
     result = train(scenario, config, out, device=args.device, resume=resume)
     p = result.progress

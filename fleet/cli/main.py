@@ -191,6 +191,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--episodes", type=cli_args.positive_int, default=None, help="training episodes (default: the preset's)")
     train.add_argument("--out", type=cli_args.output_dir, default=None, metavar="DIR", help="run folder (default runs/ALGO-SCENARIO-PRESET-sSEED)")
     train.add_argument("--resume", default=None, metavar="DIR", help="continue the run in DIR from its last.pt")
+    train.add_argument("--init", default=None, metavar="CHECKPOINT",
+                       help="fine-tune: start the actors from CHECKPOINT (a path or shipped name), e.g. the ideal "
+                            "response's policy retrained with --dynamics px4; evaluated first at episode 0")
     train.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     train.add_argument("--stop-after-solved", type=cli_args.non_negative_int, default=None, metavar="EPISODES",
                        help="stop this many episodes after the first 100 %% deterministic evaluation")

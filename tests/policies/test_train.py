@@ -130,3 +130,82 @@ def test_cli_refuses_a_meaningless_dynamics_spread(extra: list[str], message: st
     assert agrifleet(["train", str(short_path), "--preset", "cpu", "--out", str(tmp_path / "run"), *extra]) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_init_starts_from_the_checkpoints_actors_and_evaluates_them_first(short: Scenario, tmp_path: Path) -> None:
+    train(short, make_config("cpu", algorithm="matrs", **TINY), tmp_path / "first", device="cpu", show_progress=False)
+    first_best = rows(tmp_path / "first" / "eval.csv")
+    start = read_checkpoint(tmp_path / "first" / "best.pt")
+    config = make_config("cpu", algorithm="matrs", **{**TINY, "episodes": 4,
+                                                      "init_checkpoint": str(tmp_path / "first" / "best.pt")})
+    train(short, config, tmp_path / "tuned", device="cpu", show_progress=False)
+    evals = rows(tmp_path / "tuned" / "eval.csv")
+    assert [int(r["episode"]) for r in evals] == [0, 4]
+    # Episode 0 flies the warm start's actors: the same deterministic evaluation as their own best.
+    best_of_first = max(first_best, key=lambda r: (float(r["collection_rate"]), float(r["reward"])))
+    assert evals[0]["reward"] == best_of_first["reward"]
+    tuned = read_checkpoint(tmp_path / "tuned" / "last.pt")
+    assert tuned["config"]["init_checkpoint"] == str(tmp_path / "first" / "best.pt")
+    # Training moved them on from there.
+    assert any(not (tuned["actor"]["state_dict"][k] == v).all() for k, v in start["actor"]["state_dict"].items())
+
+
+def test_cli_init_from_a_shipped_checkpoint(short_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert agrifleet(["train", str(short_path), "--preset", "cpu-demos", "--episodes", "1", "--out", str(out), "--device", "cpu",
+                      "--dynamics", "px4", "--init", "matrs-benchmark-10mb"]) == 0
+    config = read_checkpoint(out / "last.pt")["config"]
+    assert config["init_checkpoint"].endswith("policies/pretrained/matrs-benchmark-10mb.pt")
+    # The actors are already what cloning would make them; the BC term stays, as an anchor.
+    assert config["bc_pretrain_updates"] == 0 and config["bc_weight"] == 10.0
+    assert int(rows(out / "eval.csv")[0]["episode"]) == 0
+
+
+def test_a_fine_tuned_run_is_demonstrated_by_the_policy_it_starts_from(short: Scenario) -> None:
+    import torch
+
+    from policies.checkpoint import load_policy
+    from policies.demonstrations import demonstration_buffer
+
+    start = load_policy("matrs-benchmark-10mb", short)
+    buffer = demonstration_buffer(short, 1, demonstrator=start)
+    rows_ = slice(0, 5)
+    obs, actions = buffer.obs[rows_], buffer.actions[rows_]
+    assert torch.allclose(actions, start.act(obs, torch.zeros(short.num_sensors)), atol=1e-6)
+    planner = demonstration_buffer(short, 1)
+    assert not torch.allclose(planner.actions[rows_], actions)
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--init", "matrs-medium"], "trained for K=3 UAVs, N=20 sensors"),  # another scenario's shape
+    (["--algo", "maddpg", "--init", "matrs-benchmark-10mb"], "gaussian actors"),
+    (["--init", "no-such-checkpoint"], "not a shipped name"),
+])
+def test_cli_init_refuses_a_checkpoint_that_does_not_fit(extra: list[str], message: str, short_path: Path, tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]) -> None:
+    assert agrifleet(["train", str(short_path), "--preset", "cpu", "--episodes", "1", "--out", str(tmp_path / "run"), *extra]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_cli_init_and_resume_are_exclusive(short_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert agrifleet(["train", str(short_path), "--resume", str(tmp_path), "--init", "matrs-benchmark-10mb"]) == 2
+    assert "--init with --resume" in capsys.readouterr().err
+
+
+def test_shipping_a_fine_tuned_run_records_what_it_started_from(short: Scenario, tmp_path: Path,
+                                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    import policies.checkpoint as checkpoint_module
+    from policies.checkpoint import file_sha256, ship_run
+
+    monkeypatch.setattr(checkpoint_module, "PRETRAINED_DIR", tmp_path / "pretrained")
+    train(short, make_config("cpu", algorithm="matrs", **TINY), tmp_path / "first", device="cpu", show_progress=False)
+    start = ship_run(tmp_path / "first", "matrs-short")
+    start_sha = file_sha256(start)
+    config = make_config("cpu", algorithm="matrs", **{**TINY, "episodes": 4, "init_checkpoint": str(start)})
+    train(short, config, tmp_path / "tuned", device="cpu", show_progress=False)
+    shipped = ship_run(tmp_path / "tuned", "matrs-short")  # replaces the checkpoint it started from
+    sidecar = json.loads(shipped.with_suffix(".json").read_text())
+    assert sidecar["fine_tuned_from"]["checkpoint"] == "matrs-short"
+    assert sidecar["fine_tuned_from"]["sha256"] == start_sha != sidecar["sha256"]
+    assert sidecar["fine_tuned_from"]["episodes_trained"] == 8
+    assert sidecar["episodes_trained"] == 8 + 4
