@@ -14,7 +14,9 @@ import struct
 from pathlib import Path
 from typing import Any
 
-from pymavlink.dialects.v20 import common as mavlink2
+# ardupilotmega: common plus ArduPilot's own messages (EKF_STATUS_REPORT 193, …); a superset, so PX4
+# logs name their frames the same.
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from fleet.log.channels import MAVLINK_ENCODING
 from fleet.replay.read import LogContents, LogReadError

@@ -6,6 +6,7 @@ early, Ctrl-C stopping them all, and the one-line error for a bad `--firmware`."
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -14,6 +15,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
@@ -265,9 +267,30 @@ def test_a_taken_px4_client_port_is_refused_before_anything_starts(
     assert not (tmp_path / "run" / "uav0.log").exists()
 
 
-def _sitl_cli(args: list[str], cwd: Path, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
-    return subprocess.Popen([*AGRIFLEET, "sitl", BENCHMARK, *args], cwd=cwd, text=True, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(REPO_ROOT), **(env or {})})
+SitlCli = Callable[..., "subprocess.Popen[str]"]
+
+
+@pytest.fixture
+def sitl_cli() -> Iterator[SitlCli]:
+    """Starts `agrifleet sitl BENCHMARK ARGS` in a folder; at teardown kills whatever is left of
+    it and of the stand-ins it started, whether or not the test's SIGINT was honoured (a test
+    that fails half-way, or a run whose SIGINT is ignored, must not leave processes behind)."""
+    started: list[tuple[subprocess.Popen[str], Path]] = []
+
+    def start(args: list[str], cwd: Path, env: dict[str, str] | None = None) -> subprocess.Popen[str]:
+        process = subprocess.Popen([*AGRIFLEET, "sitl", BENCHMARK, *args], cwd=cwd, text=True, stdout=subprocess.PIPE,
+                                   stderr=subprocess.PIPE, env={**os.environ, "PYTHONPATH": str(REPO_ROOT), **(env or {})})
+        started.append((process, cwd))
+        return process
+
+    yield start
+    for process, cwd in started:
+        if process.poll() is None:
+            process.kill()
+            process.communicate(timeout=30)
+        for record in (cwd / "runs").glob(f"sitl-*/uav*/{RECORD}"):
+            with contextlib.suppress(ProcessLookupError, ValueError, KeyError, OSError):
+                os.kill(int(json.loads(record.read_text())["pid"]), signal.SIGKILL)
 
 
 def _wait_for_records(run_root: Path, count: int, timeout_s: float = 60.0) -> list[dict]:
@@ -278,8 +301,9 @@ def _wait_for_records(run_root: Path, count: int, timeout_s: float = 60.0) -> li
     return [json.loads(p.read_text()) for p in paths]
 
 
-def test_agrifleet_sitl_prints_the_urls_and_ctrl_c_stops_every_instance(ardupilot_checkout: Path, tmp_path: Path) -> None:
-    process = _sitl_cli(["--autopilot", "ardupilot", "--firmware", str(ardupilot_checkout)], cwd=tmp_path)
+def test_agrifleet_sitl_prints_the_urls_and_ctrl_c_stops_every_instance(ardupilot_checkout: Path, tmp_path: Path,
+                                                                       sitl_cli: SitlCli) -> None:
+    process = sitl_cli(["--autopilot", "ardupilot", "--firmware", str(ardupilot_checkout)], cwd=tmp_path)
     records = _wait_for_records(tmp_path / "runs", 3)
     process.send_signal(signal.SIGINT)
     out, err = process.communicate(timeout=60)
@@ -295,8 +319,9 @@ def test_agrifleet_sitl_prints_the_urls_and_ctrl_c_stops_every_instance(ardupilo
     assert sorted(p.name for p in run_dir.glob("*.log")) == ["uav0.log", "uav1.log", "uav2.log"]
 
 
-def test_agrifleet_sitl_says_which_instance_exited_early_and_exits_1(ardupilot_checkout: Path, tmp_path: Path) -> None:
-    process = _sitl_cli(["--autopilot", "ardupilot", "--firmware", str(ardupilot_checkout)], cwd=tmp_path,
+def test_agrifleet_sitl_says_which_instance_exited_early_and_exits_1(ardupilot_checkout: Path, tmp_path: Path,
+                                                                    sitl_cli: SitlCli) -> None:
+    process = sitl_cli(["--autopilot", "ardupilot", "--firmware", str(ardupilot_checkout)], cwd=tmp_path,
                         env={"STAND_IN_FAIL": "0"})
     _wait_for_records(tmp_path / "runs", 2)
     assert process.stderr is not None

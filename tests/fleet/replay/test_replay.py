@@ -350,3 +350,17 @@ def test_mqtt_republish_reaches_a_subscriber(benchmark: Scenario, tmp_path: Path
     seen = asyncio.run(scenario())
     assert seen["uav0/telemetry"] == 30
     assert seen["mission/progress"] >= 1 and seen["uav1/events"] >= 3 and seen["uav2/status"] >= 1
+
+
+def test_exported_frames_are_named_in_ardupilots_dialect_too() -> None:
+    """The CSV export names an ArduPilot-only frame (EKF_STATUS_REPORT, 193) as ArduPilot does,
+    not MSG_193; a common one is unchanged."""
+    from pymavlink.dialects.v20 import ardupilotmega
+
+    from fleet.replay.export import mavlink_header
+
+    mav = ardupilotmega.MAVLink(None, srcSystem=1, srcComponent=1)
+    ekf = ardupilotmega.MAVLink_ekf_status_report_message(0x1FF, 0.1, 0.1, 0.1, 0.1, 0.0)
+    heartbeat = ardupilotmega.MAVLink_heartbeat_message(2, 3, 0, 0, 4, 3)
+    assert mavlink_header(ekf.pack(mav))["name"] == "EKF_STATUS_REPORT"
+    assert mavlink_header(heartbeat.pack(mav))["name"] == "HEARTBEAT"
