@@ -5,7 +5,10 @@ the fleet manager alone: K policy loops at δt = 0.1 s on one asyncio loop, one 
 limited to one thread), with the MCAP flight log `agrifleet fly` writes (in a temporary
 directory; `--no-log` to leave it out). CPU is this process's CPU time during the policy loop
 divided by the loop's wall time. Targets (issues 5 and 14): p99 ≤ 5 ms at 3 and 30 vehicles,
-≤ 20 ms at 100 and 300; CPU ≤ 0.3 ms per vehicle tick at 100.
+≤ 20 ms at 100 and 300; CPU ≤ 0.3 ms per vehicle tick at 100. The named baseline, measured
+first in the same run, is pymavlink's decode of one frame: the CPU target is also judged in
+units of it (0.3 ms = 45 decodes of 6.7 µs, the issue's machine), since the same loop costs
+twice as much on a machine half as fast.
 
 MAVLink system ids are 8 bits and the mock gives vehicle i id i+1 (1..250), so one id space
 cannot hold 300 vehicles: the fleet runs as shards of at most `--shard` vehicles, each its
@@ -17,6 +20,7 @@ own mock process (`agrifleet mock --first-vehicle`, ids 1..n on its own ports) a
     .venv/bin/python benchmarks/fleet_loop.py --vehicles 3 30 100 300 --json
     .venv/bin/python benchmarks/fleet_loop.py --vehicles 30 --profile    # CPU per stage
     .venv/bin/python benchmarks/fleet_loop.py --backend mavsdk --loop uvloop
+    .venv/bin/python benchmarks/fleet_loop.py --vehicles 300 --pin          # fleet alone on one core
 """
 
 from __future__ import annotations
@@ -35,6 +39,7 @@ import contextlib
 import cProfile
 import dataclasses
 import json
+import math
 import os
 import pstats
 import subprocess
@@ -61,6 +66,10 @@ ROOT = Path(__file__).resolve().parent.parent
 SCENARIO = ROOT / "scenarios" / "benchmark-10mb.toml"
 TARGET_P99_MS = {3: 5.0, 30: 5.0, 100: 20.0, 300: 20.0}
 TARGET_CPU_MS_PER_VEHICLE_TICK = {100: 0.3}
+ISSUE_DECODE_US = 6.7
+"""pymavlink's decode of one frame on the machine the CPU target was set on (issue 14: "parsing
+a MAVLink frame with pymavlink 6.7 µs"). The target is also judged in units of that decode,
+measured in the same run (`library_decode_us`): 0.3 ms = 45 decodes, on a machine of any speed."""
 SHARD_VEHICLES = 100
 """Vehicles per mock process and per MAVLink id space by default (at most 250)."""
 MOCK_START_S = 120.0
@@ -68,15 +77,19 @@ MOCK_START_S = 120.0
 
 
 def scenario_with(base: Scenario, count: int, steps: int) -> Scenario:
-    """`count` UAVs on a grid 2·d_safe apart (the mocks place extra vehicles the same way)."""
+    """`count` UAVs on a grid 2·d_safe apart (the mocks place extra vehicles the same way),
+    with the benchmark's data per UAV: the sensors hold count/K times theirs, so that a large
+    fleet flies its whole loop instead of emptying a field made for 3 UAVs within a few steps
+    (300 UAVs did it in 5: a p99 over 0.6 s of loop)."""
     spacing = max(2.0 * base.flight.safe_distance_m, 5.0)
     per_row = max(1, int(base.field_size_m // spacing))
     starts = [tuple(xy) for xy in base.uav_start_xy_m[:count]]
     starts += [((k % per_row) * spacing + spacing / 2, (k // per_row) * spacing + spacing / 2)
                for k in range(count - len(starts))]
     headings = np.concatenate([base.uav_start_heading_rad[:count], np.zeros(max(0, count - base.num_uavs))])
+    volume = base.sensor_volume_bits * max(1.0, count / base.num_uavs)
     return dataclasses.replace(base, uav_start_xy_m=np.asarray(starts, dtype=np.float64),
-                               uav_start_heading_rad=headings, max_steps=steps)
+                               uav_start_heading_rad=headings, max_steps=steps, sensor_volume_bits=volume)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -167,6 +180,39 @@ def shard_sink(sink: Any, shard: Shard) -> Any:
     if sink is None:
         return None
     return lambda system_id, direction, raw, time_s: sink(shard.global_id(system_id), direction, raw, time_s)
+
+
+@dataclasses.dataclass(frozen=True)
+class Pinning:
+    """`--pin`: the mission's process alone on one core, everything it starts (mocks, the log's
+    writer) on the others, so that "one process on one core" is what is measured."""
+
+    mission: frozenset[int]
+    others: frozenset[int]
+
+    @staticmethod
+    def plan(enabled: bool) -> Pinning | None:
+        """The first allowed core for the mission, the rest for the others; None when not asked
+        for or fewer than two cores are allowed."""
+        cores = sorted(os.sched_getaffinity(0))
+        if not enabled or len(cores) < 2:
+            return None
+        return Pinning(frozenset(cores[:1]), frozenset(cores[1:]))
+
+    def pin_self(self) -> None:
+        """This process on the mission's core: every thread it has (torch's too); later ones inherit."""
+        for task in os.listdir("/proc/self/task"):
+            with contextlib.suppress(ProcessLookupError):
+                os.sched_setaffinity(int(task), self.mission)
+
+    def place(self, pid: int) -> None:
+        """Put one of the started processes on the other cores."""
+        with contextlib.suppress(ProcessLookupError):
+            os.sched_setaffinity(pid, self.others)
+
+    def describe(self) -> str:
+        return f"mission on core {','.join(map(str, sorted(self.mission)))}, mocks and log writer on " \
+               f"{','.join(map(str, sorted(self.others)))}"
 
 
 def process_cpu_s(pid: int) -> float:
@@ -269,29 +315,34 @@ def profile_table(times: dict[str, float], cpu_s: float, vehicle_ticks: int) -> 
 # --- one measurement ---------------------------------------------------------------------
 
 async def measure(count: int, steps: int, policy_spec: str, backend: str = "mavlink", log: bool = True,
-                  profile: bool = False, per_shard: int = SHARD_VEHICLES, verbose: bool = False) -> dict[str, Any]:
+                  profile: bool = False, per_shard: int = SHARD_VEHICLES, verbose: bool = False,
+                  pin: Pinning | None = None) -> dict[str, Any]:
     scenario = scenario_with(load_scenario(SCENARIO), count, steps)
     policy = load_policy(policy_spec, scenario)
     shards = plan_shards(count, per_shard, free_base_port(count))
-    with tempfile.TemporaryDirectory(prefix="fleet-loop-") as tmp, running_mocks(shards, Path(tmp)) as mocks:
-        row = await fly(scenario, policy, shards, backend, Path(tmp) / "flight.mcap" if log else None, profile, verbose)
+    with tempfile.TemporaryDirectory(prefix="fleet-loop-") as tmp, running_mocks(shards, Path(tmp), pin) as mocks:
+        row = await fly(scenario, policy, shards, backend, Path(tmp) / "flight.mcap" if log else None, profile, verbose,
+                        pin)
         row["mock_processes"] = len(shards)
         row["mock_cpu_pct_of_core"] = 100.0 * sum(process_cpu_s(p.pid) for p in mocks) / max(row.pop("_wall_since_start"), 1e-9)
         dead = [p for p in mocks if p.poll() is not None]
         if dead:
             row["mock_errors"] = [Path(tmp, f"mock-{s.first}.err").read_text()[-400:] for s, p in zip(shards, mocks)
                                   if p.poll() is not None]
-    row.update(vehicles=count, policy=getattr(policy, "name", policy_spec), backend=backend)
+    row.update(vehicles=count, policy=getattr(policy, "name", policy_spec), backend=backend,
+               pinned=None if pin is None else pin.describe())
     return row
 
 
 @contextlib.contextmanager
-def running_mocks(shards: list[Shard], tmp: Path) -> Iterator[list[subprocess.Popen[bytes]]]:
+def running_mocks(shards: list[Shard], tmp: Path, pin: Pinning | None = None) -> Iterator[list[subprocess.Popen[bytes]]]:
     procs = []
     try:
         for shard in shards:
             with open(tmp / f"mock-{shard.first}.err", "wb") as err:
                 procs.append(subprocess.Popen(mock_command(shard), stdout=subprocess.DEVNULL, stderr=err, cwd=ROOT))
+            if pin is not None:
+                pin.place(procs[-1].pid)
         yield procs
     finally:
         for p in procs:
@@ -301,7 +352,7 @@ def running_mocks(shards: list[Shard], tmp: Path) -> Iterator[list[subprocess.Po
 
 
 async def fly(scenario: Scenario, policy: Any, shards: list[Shard], backend: str, log_path: Path | None,
-              profile: bool, verbose: bool = False) -> dict[str, Any]:
+              profile: bool, verbose: bool = False, pin: Pinning | None = None) -> dict[str, Any]:
     marks: dict[str, tuple[float, float]] = {}
     profiler = cProfile.Profile(time.process_time) if profile else None
     started = time.perf_counter()
@@ -328,6 +379,8 @@ async def fly(scenario: Scenario, policy: Any, shards: list[Shard], backend: str
             if log_path is not None:
                 log = await stack.enter_async_context(
                     FlightLog(log_path, scenario, policy_identity(policy), ["benchmarks/fleet_loop.py"]))
+                if pin is not None and log.writer_pid is not None:
+                    pin.place(log.writer_pid)
             sink = None if log is None else _mavlink_sink(log, {k + 1: k for k in range(scenario.num_uavs)})
             parts = [(s, _open_fleet(backend, udpin_urls("127.0.0.1", s.base_port, s.count), frame, clock, "auto",
                                      shard_sink(sink, s))) for s in shards]
@@ -356,21 +409,45 @@ async def fly(scenario: Scenario, policy: Any, shards: list[Shard], backend: str
     return row
 
 
-def judge(row: dict[str, Any]) -> dict[str, Any]:
-    """The issue's targets for this row, and whether they were met."""
+def library_decode_us(batches: int = 5, frames: int = 20_000) -> float:
+    """The named baseline, measured in this run: pymavlink's own decode of one GLOBAL_POSITION_INT
+    frame (the message the loop reads most), µs, the fastest of `batches` (the least disturbed)."""
+    from pymavlink.dialects.v20 import ardupilotmega
+
+    frame = ardupilotmega.MAVLink_global_position_int_message(1, 473977418, 85455938, 488000, 5000, 120, -35, 2,
+                                                              9000).pack(ardupilotmega.MAVLink(None, 1, 1))
+    decoder = ardupilotmega.MAVLink(None)
+    best = math.inf
+    for _ in range(batches):
+        start = time.perf_counter()
+        for _ in range(frames):
+            decoder.decode(bytearray(frame))
+        best = min(best, (time.perf_counter() - start) / frames * 1e6)
+    return best
+
+
+def judge(row: dict[str, Any], decode_us: float) -> dict[str, Any]:
+    """The issue's targets for this row, and whether they were met: the CPU one in milliseconds
+    and in units of the library's decode measured in this run (the machine's speed taken out)."""
     n = row["vehicles"]
     p99, cpu = TARGET_P99_MS.get(n), TARGET_CPU_MS_PER_VEHICLE_TICK.get(n)
     row["target_p99_ms"], row["target_cpu_ms_per_tick"] = p99, cpu
+    row["library_decode_us"] = round(decode_us, 2)
     if "error" not in row:
+        row["cpu_per_tick_in_decodes"] = round(row["cpu_ms_per_tick"] * 1000.0 / decode_us, 1)
         row["p99_met"] = None if p99 is None else row["lateness_ms"]["p99"] <= p99
         row["cpu_met"] = None if cpu is None else row["cpu_ms_per_tick"] <= cpu
+        row["cpu_met_in_decodes"] = None if cpu is None else row["cpu_per_tick_in_decodes"] <= cpu * 1000.0 / ISSUE_DECODE_US
     return row
 
 
 def print_table(rows: list[dict[str, Any]], steps: int) -> None:
     first = rows[0]
     print(f"fleet loop, δt = 0.1 s, mocks in other processes, policy {first['policy']}, backend {first['backend']}, "
-          f"{steps} steps, log {'on' if first.get('log_bytes') is not None else 'off'}")
+          f"{steps} steps, log {'on' if first.get('log_bytes') is not None else 'off'}, "
+          f"{'pinned: ' + first['pinned'] if first.get('pinned') else 'not pinned'}")
+    print(f"baseline: pymavlink decodes one GLOBAL_POSITION_INT frame in {first['library_decode_us']:.2f} µs here "
+          f"({ISSUE_DECODE_US:g} µs where the targets were set)")
     print(f"{'vehicles':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'CPU %core':>10} {'ms/veh-tick':>11} "
           f"{'mocks %core':>11} {'log MB':>7}  targets")
     for r in rows:
@@ -383,7 +460,10 @@ def print_table(rows: list[dict[str, Any]], steps: int) -> None:
         if r["target_p99_ms"] is not None:
             verdicts.append(f"p99 ≤ {r['target_p99_ms']:g} ms {'met' if r['p99_met'] else 'missed'}")
         if r["target_cpu_ms_per_tick"] is not None:
-            verdicts.append(f"CPU ≤ {r['target_cpu_ms_per_tick']:g} ms {'met' if r['cpu_met'] else 'missed'}")
+            in_decodes = r["target_cpu_ms_per_tick"] * 1000.0 / ISSUE_DECODE_US
+            verdicts.append(f"CPU ≤ {r['target_cpu_ms_per_tick']:g} ms {'met' if r['cpu_met'] else 'missed'}, "
+                            f"≤ {in_decodes:.0f} decodes {'met' if r['cpu_met_in_decodes'] else 'missed'} "
+                            f"({r['cpu_per_tick_in_decodes']:.0f})")
         log_mb = f"{r['log_bytes'] / 1e6:7.1f}" if r.get("log_bytes") is not None else f"{'—':>7}"
         print(f"{r['vehicles']:>8} {lt['p50']:>8.2f} {lt['p99']:>8.2f} {lt['max']:>8.2f} {r['cpu_pct_of_core']:>10.1f} "
               f"{r['cpu_ms_per_tick']:>11.3f} {r['mock_cpu_pct_of_core']:>11.0f} {log_mb}  {'; '.join(verdicts) or '—'}")
@@ -406,18 +486,26 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true", help="CPU per stage (cProfile, policy loop only)")
     parser.add_argument("--shard", type=int, default=SHARD_VEHICLES, help="vehicles per mock process / id space")
     parser.add_argument("--verbose", action="store_true", help="the mission's events on stderr as they happen")
+    parser.add_argument("--pin", action="store_true",
+                        help="this process alone on one core, the mocks and the log writer on the others (≥ 2 cores)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(1)
     counts = args.vehicles or ([3, 30] if args.quick else [3, 30, 100])
     steps = int(round((args.seconds or (8.0 if args.quick else 30.0)) / 0.1))
+    pin = Pinning.plan(args.pin)
+    if args.pin and pin is None:
+        print("--pin: fewer than two cores allowed; not pinned", file=sys.stderr)
+    if pin is not None:
+        pin.pin_self()  # before any child: the mocks and the writer are then placed on the others
+    decode_us = library_decode_us()  # before any mock runs: the machine as the loop finds it
     rows = []
     for n in counts:
         with asyncio.Runner(loop_factory=event_loop_factory(args.loop)) as runner:
             row = runner.run(measure(n, steps, args.policy, args.backend, not args.no_log, args.profile, args.shard,
-                                     args.verbose))
+                                     args.verbose, pin))
         row["loop"] = args.loop
-        rows.append(judge(row))
+        rows.append(judge(row, decode_us))
         # One line per row as it ends (a 300-vehicle row takes minutes); stdout stays the result.
         print(f"{n} vehicles: " + (row["error"] if "error" in row else
               f"p99 {row['lateness_ms']['p99']:.1f} ms, {row['cpu_ms_per_tick']:.3f} ms CPU per vehicle tick"),

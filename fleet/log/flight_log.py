@@ -219,6 +219,8 @@ class FlightLog:
         self._last_mission_s = 0.0
         self._closed = False
         self._failed: OSError | None = None
+        self._taking = False
+        """Open, not closed, not failed: `mavlink` may skip `_ready`."""
         self._ticker: asyncio.Task[None] | None = None
         self._foxglove = foxglove
         self.foxglove_url: str | None = None
@@ -226,6 +228,11 @@ class FlightLog:
         self.messages_written = 0
 
     # --- lifecycle -------------------------------------------------------------------
+
+    @property
+    def writer_pid(self) -> int | None:
+        """The writer process's id once open (a benchmark pins it off the mission's core)."""
+        return None if self._process is None else self._process.pid
 
     @property
     def failed(self) -> OSError | None:
@@ -256,6 +263,7 @@ class FlightLog:
         if self._foxglove is not None:
             self._await_foxglove()
         self._batch_since = time.monotonic()
+        self._taking = self._failed is None
         return self
 
     def _await_foxglove(self) -> None:
@@ -335,6 +343,7 @@ class FlightLog:
         if self._closed:
             return
         self._closed = True
+        self._taking = False
         if self._process is None:
             return
         self._send_batch()
@@ -390,6 +399,7 @@ class FlightLog:
             self._send_batch()
 
     def _stop(self, exc: OSError) -> None:
+        self._taking = False
         if self._failed is None:
             self._failed = exc
             print(f"warning: flight log {self.path} stopped: {exc}; the mission goes on without it",
@@ -459,7 +469,9 @@ class FlightLog:
     def mavlink(self, vehicle: int, direction: Direction, frame: bytes, time_s: float) -> None:
         """One raw MAVLink frame received from (`rx`) or sent to (`tx`) a vehicle; log_time
         is now, which the caller makes the receive or send time by calling at once."""
-        if not self._ready():
+        # `_ready` and `_added` inline (one frame is ~ten times as frequent as a tick): the
+        # flag is False whenever `_ready` would raise or refuse, and it then decides.
+        if not self._taking and not self._ready():
             return
         index = _DIRECTIONS.get(direction)  # type: ignore[call-overload]
         # `type(...) is int` first: the ABC check costs more than the rest of this call.
@@ -467,8 +479,13 @@ class FlightLog:
                 or not 0 <= vehicle < self._num_uavs:
             raise ValueError(f"MAVLink frame for vehicle {vehicle!r} direction {direction!r}: expected a UAV index "
                              f"0..{self._num_uavs - 1} and 'rx' or 'tx'")
-        self._batch.append(("m", self._clock(), int(vehicle), index, bytes(frame), time_s))
-        self._added(time_s)
+        batch = self._batch
+        batch.append(("m", self._clock(), int(vehicle), index, bytes(frame), time_s))
+        if time_s < self._batch_mission_s:
+            self._batch_mission_s = time_s
+        if (len(batch) >= BATCH_ITEMS or time.monotonic() - self._batch_since >= self._batch_interval_s
+                or time_s - self._batch_mission_s >= self._batch_interval_s):
+            self._send_batch()
 
     def summary(self, summary_json: dict[str, Any]) -> None:
         """The mission summary (`MissionSummary.to_json()`, link statistics in its `link`)."""

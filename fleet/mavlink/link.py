@@ -16,9 +16,12 @@ reads are decoded (`DecodeSet`; HEARTBEAT always, for discovery); the other know
 their checksum checked and are counted, logged and skipped by header, so a vehicle streaming
 at PX4's default rates costs the decode of what the mission uses, not of everything it sends.
 Messages without arrays or strings are decoded by a shorter path than pymavlink's generic
-`decode` that gives the same message object (`decode_frame`). UDP sockets are read with
-`loop.add_reader` and `recvfrom_into` until the socket is empty, one callback per readiness
-rather than per datagram. A TCP link connects in the background, retrying until the vehicle
+`decode` that gives the same message object (`decode_frame`), and the ids a subscriber takes
+as field tuples (`subscribe(..., on_fields=...)`) by the same path without the object
+(`decode_fields`). UDP sockets are read with `loop.add_reader` and `recvfrom_into` until the
+socket is empty, one callback per readiness rather than per datagram, and a datagram that is
+one whole frame is accepted without the frame scan. `send_payload` sends a message packed
+into its payload by the caller (the setpoints), as `send` would frame it. A TCP link connects in the background, retrying until the vehicle
 accepts, and reconnects after a drop; each outage is one logged line.
 """
 
@@ -29,7 +32,7 @@ import contextlib
 import logging
 import socket
 import struct
-from collections.abc import Callable, Container, Iterable
+from collections.abc import Callable, Container, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Literal
 from urllib.parse import urlsplit
@@ -62,6 +65,10 @@ MAVLINK2_MAGIC = 0xFD
 MAVLINK2_SIGNED = 0x01
 """incompat_flags bit: a 13-byte signature follows the checksum."""
 
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+"""A MAVLink 2 header as pymavlink packs it: magic, length, flags, seq, system, component, id."""
+_CRC = struct.Struct("<H")
+
 _log = logging.getLogger(__name__)
 
 Scheme = Literal["udpin", "udpout", "tcp", "serial"]
@@ -71,6 +78,8 @@ MessageHandler = Callable[[Any, float], None]
 """(decoded pymavlink message, mission time of arrival)."""
 FrameHandler = Callable[[int, float], None]
 """(message id, mission time) of a frame of a known id its subscriber does not decode."""
+FieldsHandler = Callable[[tuple[Any, ...], float], None]
+"""(a flat message's fields in declaration order, mission time of arrival): no message object."""
 SkippedHandler = Callable[[int, int, float], None]
 """(system id, message id, mission time) of a frame of a known id that was not decoded."""
 KNOWN_IDS: Container[int] = mavlink.mavlink_map
@@ -177,6 +186,15 @@ class DecodeSet:
 
     default: Container[int] = field(default_factory=lambda: KNOWN_IDS)
     of_system: dict[int, Container[int]] = field(default_factory=dict)
+    flat: dict[int, FieldsHandler] = field(default_factory=dict)
+    """`flat_key(system, msgid)` → the handler that takes that system's messages of that id as
+    field tuples (`decode_fields`): the ids a subscriber reads most often, without building a
+    pymavlink object per frame."""
+
+
+def flat_key(system: int, msgid: int) -> int:
+    """One int per (system id, message id) for `DecodeSet.flat`: a dict lookup, no tuple per frame."""
+    return system << 24 | msgid
 
 
 _Plan = tuple[Any, struct.Struct, bytes, tuple[int, ...] | None]
@@ -195,6 +213,8 @@ def _plan(msgid: int) -> _Plan | None:
 
 
 _PLANS: dict[int, _Plan | None] = {msgid: _plan(msgid) for msgid in mavlink.mavlink_map}
+_CRC_EXTRAS: dict[int, bytes] = {msgid: bytes((msgtype.crc_extra,)) for msgid, msgtype in mavlink.mavlink_map.items()}
+"""Each known id's CRC extra as the byte the checksum takes (built once, not once per frame)."""
 
 
 def crc16(data: bytes) -> int:
@@ -206,8 +226,28 @@ def frame_crc_ok(frame: bytes, msgid: int) -> bool:
     """Whether a whole frame of a known id carries its right CRC-16/MCRF4XX (X.25) checksum: over
     the header after the magic byte, the payload and the id's CRC extra (MAVLink 2 spec, "CRC")."""
     end = len(frame) - (2 + (13 if frame[0] == MAVLINK2_MAGIC and frame[2] & MAVLINK2_SIGNED else 0))
-    extra = bytes((mavlink.mavlink_map[msgid].crc_extra,))
-    return crc16(frame[1:end] + extra) == frame[end] | frame[end + 1] << 8
+    return crc16(frame[1:end] + _CRC_EXTRAS[msgid]) == frame[end] | frame[end + 1] << 8
+
+
+def _short_path(frame: bytes, msgid: int) -> _Plan | None:
+    """The plan of a frame that can be decoded by one `struct.unpack`: an unsigned MAVLink 2
+    frame of a message without arrays or strings; None for every other frame."""
+    plan = _PLANS[msgid]
+    if plan is None or frame[0] != MAVLINK2_MAGIC or frame[2] & MAVLINK2_SIGNED:
+        return None
+    return plan
+
+
+def _wire_fields(frame: bytes, msgid: int, unpacker: struct.Struct, extra: bytes) -> tuple[Any, ...]:
+    """The payload's fields in wire order after checking the checksum; raises MAVError on a bad one."""
+    end = len(frame) - 2
+    if crc16(frame[1:end] + extra) != frame[end] | frame[end + 1] << 8:
+        raise mavlink.MAVError(f"invalid MAVLink CRC in msgID {msgid}")
+    payload = frame[10:end]
+    missing = unpacker.size - len(payload)
+    if missing:
+        payload = payload + bytes(missing) if missing > 0 else payload[:unpacker.size]
+    return unpacker.unpack(payload)
 
 
 def decode_frame(decoder: Any, frame: bytes, msgid: int) -> Any:
@@ -219,27 +259,39 @@ def decode_frame(decoder: Any, frame: bytes, msgid: int) -> Any:
     fields pymavlink's `MAVLink.decode` sets (`_header`, `_msgbuf`, `_payload`, `_crc`,
     `_signed`). Everything else is `decoder.decode` itself.
     """
-    plan = _PLANS[msgid]
-    if plan is None or frame[0] != MAVLINK2_MAGIC or frame[2] & MAVLINK2_SIGNED:
+    plan = _short_path(frame, msgid)
+    if plan is None:
         return decoder.decode(bytearray(frame))
     msgtype, unpacker, extra, order = plan
-    end = len(frame) - 2
-    crc = frame[end] | frame[end + 1] << 8
-    if crc16(frame[1:end] + extra) != crc:
-        raise mavlink.MAVError(f"invalid MAVLink CRC in msgID {msgid}")
-    payload = frame[10:end]
-    missing = unpacker.size - len(payload)
-    if missing:
-        payload = payload + bytes(missing) if missing > 0 else payload[:unpacker.size]
-    fields = unpacker.unpack(payload)
+    fields = _wire_fields(frame, msgid, unpacker, extra)
     msg = msgtype(*fields) if order is None else msgtype(*[fields[i] for i in order])
+    end = len(frame) - 2
     msgbuf = bytearray(frame)
     msg._signed = False
     msg._msgbuf = msgbuf
     msg._payload = msgbuf[6:end]  # sic: pymavlink's own offset, kept so both paths agree
-    msg._crc = crc
+    msg._crc = frame[end] | frame[end + 1] << 8
     msg._header = mavlink.MAVLink_header(msgid, frame[2], frame[3], frame[1], frame[4], frame[5], frame[6])
     return msg
+
+
+def decode_fields(decoder: Any, frame: bytes, msgid: int) -> tuple[Any, ...]:
+    """One whole frame of a flat message (no arrays or strings) as its fields in declaration
+    order, the values `decode_frame`'s message carries; raises on a bad checksum. The short
+    path builds no message object, header or buffer copy; signed and MAVLink 1 frames go
+    through pymavlink's decode."""
+    plan = _short_path(frame, msgid)
+    if plan is None:
+        msg = decoder.decode(bytearray(frame))
+        return tuple(getattr(msg, name) for name in msg.fieldnames)
+    _, unpacker, extra, order = plan
+    fields = _wire_fields(frame, msgid, unpacker, extra)
+    return fields if order is None else tuple([fields[i] for i in order])
+
+
+def is_flat(msgid: int) -> bool:
+    """Whether `msgid` is a known message without arrays or strings (one `decode_fields` takes)."""
+    return _PLANS.get(msgid) is not None
 
 
 class MavlinkLink:
@@ -334,7 +386,7 @@ class MavlinkLink:
     def _read_datagrams(self) -> None:
         """Every datagram waiting on the socket (up to UDP_READS_PER_WAKE), into one reused
         buffer: one readiness callback for a burst, no 256 KiB buffer per datagram."""
-        sock, buffer, receive = self._sock, self._rx_buffer, self._receive
+        sock, buffer, receive, accept, now = self._sock, self._rx_buffer, self._receive, self._accept, self.clock.now
         assert sock is not None
         view = memoryview(buffer)
         for _ in range(UDP_READS_PER_WAKE):
@@ -346,7 +398,11 @@ class MavlinkLink:
                 # ICMP port-unreachable from a peer that went away (udpout): the silence
                 # watchdog handles it.
                 return
-            receive(bytes(view[:size]), peer)
+            data = bytes(view[:size])
+            # One whole frame per datagram is how autopilots send: accepted without the scan.
+            # Anything else, or a frame refused, goes the general way (which finds the same).
+            if not (size > 11 and size == _whole_frame_size(data) and accept(data, peer, now())):
+                receive(data, peer)
 
     def _open_serial(self, loop: asyncio.AbstractEventLoop) -> None:
         import serial  # pyserial, a pymavlink dependency; imported only for serial links
@@ -458,22 +514,29 @@ class MavlinkLink:
     def _accept(self, frame: bytes, peer: Any, now: float) -> bool:
         """Count, log and route one whole frame; False when a known id fails its checksum.
 
-        Decoded only when the sender's subscriber reads the id (`self.decode`); the others
-        of known ids are checksummed, counted and logged all the same."""
+        Decoded only when the sender's subscriber reads the id (`self.decode`): as field
+        tuples where it takes them so (`DecodeSet.flat`), else as messages; the others of
+        known ids are checksummed, counted and logged all the same."""
         if frame[0] == MAVLINK2_MAGIC:
             msgid, seq, system, component = frame[7] | frame[8] << 8 | frame[9] << 16, frame[4], frame[5], frame[6]
         else:
             msgid, seq, system, component = frame[5], frame[2], frame[3], frame[4]
         if system == GCS_SYSTEM_ID:
             return True
-        known = msgid in KNOWN_IDS
-        msg = None
-        if known:
-            decode = self.decode
+        decode = self.decode
+        flat = decode.flat.get(system << 24 | msgid)  # flat_key, inline: this runs for every frame
+        known = flat is not None or msgid in KNOWN_IDS
+        msg = fields = None
+        if flat is not None:
+            try:
+                fields = decode_fields(self._decoder, frame, msgid)
+            except Exception:  # a corrupt frame must never stop the link
+                return False
+        elif known:
             if msgid in decode.of_system.get(system, decode.default):
                 try:
                     msg = decode_frame(self._decoder, frame, msgid)
-                except Exception:  # a corrupt frame must never stop the link
+                except Exception:
                     return False
             elif not frame_crc_ok(frame, msgid):
                 return False
@@ -485,7 +548,11 @@ class MavlinkLink:
         stats.count_rx(component, seq, len(frame))
         if self._frame_sink is not None:
             self._frame_sink(system, "rx", frame, now)
-        if msg is not None:
+        if fields is not None:
+            self._peer_of_system[system] = peer
+            self.decoded += 1
+            flat(fields, now)  # type: ignore[misc]
+        elif msg is not None:
             self._peer_of_system[system] = peer
             self.decoded += 1
             self._on_message(msg, now)
@@ -505,8 +572,33 @@ class MavlinkLink:
             return
         frame = msg.pack(self._tx)
         self._tx.seq = (self._tx.seq + 1) % 256
-        targets = [system_id] if system_id is not None else (self.systems or [0])
+        self._send_frame(frame, system_id)
+
+    def send_payload(self, msgid: int, payload: bytes, system_id: int | None = None) -> None:
+        """`send` for a message already packed into its payload (wire order, as its class's
+        `unpacker` packs it): the frame `msg.pack` would make, in the same sequence, without
+        building a pymavlink message per send (a setpoint per vehicle per tick)."""
+        if self.closed:
+            return
+        tx = self._tx
+        body = payload.rstrip(b"\0") or payload[:1]  # MAVLink 2 trims trailing zeros, as pymavlink's pack
+        header = _V2_HEADER.pack(MAVLINK2_MAGIC, len(body), 0, 0, tx.seq, tx.srcSystem, tx.srcComponent,
+                                 msgid & 0xFFFF, msgid >> 16)
+        crc = crc16(header[1:] + body + _CRC_EXTRAS[msgid])
+        tx.seq = (tx.seq + 1) % 256
+        self._send_frame(header + body + _CRC.pack(crc), system_id)
+
+    def _send_frame(self, frame: bytes, system_id: int | None) -> None:
         scheme = self.address.scheme
+        if system_id and scheme == "udpin":
+            # One system on a udpin link (every setpoint): what the general case below does
+            # for it, without the target list and set.
+            peer = self._peer_of_system.get(system_id)
+            if peer is not None:
+                self._send_datagram(frame, peer)
+                self._count_tx(system_id, frame, self.clock.now())
+            return
+        targets = [system_id] if system_id is not None else (self.systems or [0])
         if scheme == "udpin":
             peers = {self._peer_of_system[s] for s in targets if s in self._peer_of_system}
             for peer in peers:
@@ -522,13 +614,17 @@ class MavlinkLink:
         now = self.clock.now()
         for system in targets:
             if system and (system in self._peer_of_system or scheme != "udpin"):
-                stats = self.stats.get(system)
-                if stats is None:
-                    stats = self.stats[system] = SystemStats()
-                stats.tx_messages += 1
-                stats.tx_bytes += len(frame)
-                if self._frame_sink is not None:
-                    self._frame_sink(system, "tx", frame, now)
+                self._count_tx(system, frame, now)
+
+    def _count_tx(self, system: int, frame: bytes, now: float) -> None:
+        """A frame sent to `system`: its counters, and the log."""
+        stats = self.stats.get(system)
+        if stats is None:
+            stats = self.stats[system] = SystemStats()
+        stats.tx_messages += 1
+        stats.tx_bytes += len(frame)
+        if self._frame_sink is not None:
+            self._frame_sink(system, "tx", frame, now)
 
     def _send_datagram(self, frame: bytes, peer: Any) -> None:
         """One datagram to `peer` (None: the connected udpout peer); a full send buffer drops
@@ -648,10 +744,16 @@ class MavlinkNetwork:
             handler(msgid, now)
 
     def subscribe(self, system_id: int, handler: MessageHandler, message_ids: Iterable[int] | None = None,
-                  on_frame: FrameHandler | None = None) -> None:
+                  on_frame: FrameHandler | None = None, on_fields: Mapping[int, FieldsHandler] | None = None) -> None:
         """`handler` gets the system's messages of `message_ids` decoded (every known id when
-        None); `on_frame` the id and time of its other frames of known ids, undecoded. One
+        None); `on_fields` (message id → handler) the messages of flat ids as field tuples
+        instead (`decode_fields`; never HEARTBEAT, which discovery reads as a message);
+        `on_frame` the id and time of its other frames of known ids, undecoded. One
         subscriber per system: a second replaces the first."""
+        fields = dict(on_fields or {})
+        bad = [i for i in fields if not is_flat(i) or i in DISCOVERY_IDS]
+        if bad:
+            raise ValueError(f"message ids {bad} cannot be taken as field tuples (not flat, or HEARTBEAT)")
         self._handlers[system_id] = handler
         if on_frame is None:
             self._frame_handlers.pop(system_id, None)
@@ -659,6 +761,10 @@ class MavlinkNetwork:
             self._frame_handlers[system_id] = on_frame
         self.decode.of_system[system_id] = (
             KNOWN_IDS if message_ids is None else DISCOVERY_IDS | {i for i in message_ids if i in KNOWN_IDS})
+        flat = self.decode.flat
+        for key in [key for key in flat if key >> 24 == system_id]:
+            del flat[key]
+        flat.update((flat_key(system_id, msgid), take) for msgid, take in fields.items())
 
     @property
     def decoded(self) -> int:
@@ -670,6 +776,12 @@ class MavlinkNetwork:
         link = self._link_of_system.get(system_id)
         if link is not None:
             link.send(msg, system_id)
+
+    def send_payload(self, system_id: int, msgid: int, payload: bytes) -> None:
+        """`send` of a message packed into its payload (`MavlinkLink.send_payload`)."""
+        link = self._link_of_system.get(system_id)
+        if link is not None:
+            link.send_payload(msgid, payload, system_id)
 
     async def wait_for_systems(self, system_ids: set[int], timeout_s: float) -> set[int]:
         """Wait (mission seconds) until every id in `system_ids` has sent a HEARTBEAT;
@@ -706,6 +818,14 @@ def _next_magic(buf: bytes | bytearray, start: int) -> int:
     """Index of the first MAVLink 1 or 2 start byte at or after `start`; -1 if none."""
     hits = [i for i in (buf.find(MAVLINK2_MAGIC, start), buf.find(MAVLINK1_MAGIC, start)) if i >= 0]
     return min(hits, default=-1)
+
+
+def _whole_frame_size(frame: bytes) -> int:
+    """The length a datagram that starts with a frame header would have if it held exactly
+    that frame; -1 when it does not start with a magic byte."""
+    if frame[0] == MAVLINK2_MAGIC:
+        return 12 + frame[1] + (13 if frame[2] & MAVLINK2_SIGNED else 0)
+    return 8 + frame[1] if frame[0] == MAVLINK1_MAGIC else -1
 
 
 def _frame_size(buf: bytes | bytearray, start: int) -> int | None:

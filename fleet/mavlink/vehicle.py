@@ -36,6 +36,9 @@ from sim.clock import ScaledClock
 
 VELOCITY_YAW_TYPE_MASK = 0x09C7
 """SET_POSITION_TARGET_LOCAL_NED: use velocity and yaw, ignore position, acceleration, yaw rate."""
+_SETPOINT = mavlink.MAVLink_set_position_target_local_ned_message.unpacker
+"""Its payload in wire order: time_boot_ms, x, y, z, vx, vy, vz, afx, afy, afz, yaw, yaw_rate,
+type_mask, target_system, target_component, coordinate_frame."""
 MIN_REAL_TIMEOUT_S = 0.25
 """Floor under any timeout in wall seconds: under --speedup a mission second can be a few
 milliseconds, shorter than one scheduling hiccup of a loaded machine."""
@@ -118,9 +121,9 @@ class VehicleState:
     def set_velocity(self, v_north_mps: float, v_east_mps: float, v_down_mps: float, frame: FieldFrame) -> None:
         """A measured NED velocity, with what follows from it in the field frame."""
         self.velocity_ned_mps = (v_north_mps, v_east_mps, v_down_mps)
-        self.velocity_xy_mps = frame.ned_velocity_to_field(v_north_mps, v_east_mps)
+        self.velocity_xy_mps = vx, vy = frame.ned_velocity_to_field(v_north_mps, v_east_mps)
         self.speed_mps = math.hypot(v_north_mps, v_east_mps)
-        self.course_rad = frame.course_rad(v_north_mps, v_east_mps)
+        self.course_rad = math.atan2(vy, vx)  # frame.course_rad's, from the velocity just mapped
 
     def last_text(self, prefix: str = "", since_s: float = -math.inf) -> str | None:
         for time_s, _, text in reversed(self.statustexts):
@@ -248,7 +251,15 @@ class MavlinkVehicle(Vehicle):
             mavlink.MAVLINK_MSG_ID_COMMAND_ACK: self._on_command_ack,
             mavlink.MAVLINK_MSG_ID_PARAM_VALUE: self._on_param_value,
         }
-        network.subscribe(system_id, self._on_message, self.message_ids, self._on_frame)
+        # The frequent flat ones (GLOBAL_POSITION_INT alone is 30 Hz) as field tuples, in
+        # declaration order: the link builds no pymavlink message for them.
+        self._field_handlers: dict[int, Callable[[tuple[Any, ...], float], None]] = {
+            mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._on_global_position_fields,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._on_sys_status_fields,
+            mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._on_gps_fields,
+            mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._on_extended_state_fields,
+        }
+        network.subscribe(system_id, self._on_message, self.message_ids, self._on_frame, self._field_handlers)
 
     @property
     def message_ids(self) -> frozenset[int]:
@@ -268,6 +279,10 @@ class MavlinkVehicle(Vehicle):
     def _on_frame(self, msgid: int, now: float) -> None:
         """A frame of an id we do not read: the vehicle is heard, and so is that stream
         (`_watch_streams` requests a requested stream again only when it stops coming)."""
+        self._heard(msgid, now)
+
+    def _heard(self, msgid: int, now: float) -> None:
+        """What every frame of the vehicle's says, decoded or not: it and its stream are alive."""
         self.state.last_heard_s = now
         self._heard_s[msgid] = now
 
@@ -292,33 +307,65 @@ class MavlinkVehicle(Vehicle):
         self.state.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
 
     def _on_global_position(self, msg: Any, now: float) -> None:
+        self._set_position(msg.lat, msg.lon, msg.alt, msg.relative_alt, msg.vx, msg.vy, msg.vz, msg.hdg, now)
+
+    def _on_global_position_fields(self, fields: tuple[Any, ...], now: float) -> None:
+        self._heard(mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, now)
+        _, lat, lon, alt, relative_alt, vx, vy, vz, hdg = fields
+        self._set_position(lat, lon, alt, relative_alt, vx, vy, vz, hdg, now)
+
+    def _set_position(self, lat: int, lon: int, alt: int, relative_alt: int, vx: int, vy: int, vz: int, hdg: int,
+                      now: float) -> None:
+        """GLOBAL_POSITION_INT's fields (degE7, mm, cm/s, cdeg) into the state."""
         s = self.state
-        s.latitude_deg = msg.lat * 1e-7
-        s.longitude_deg = msg.lon * 1e-7
-        s.altitude_amsl_m = msg.alt * 1e-3
-        s.relative_altitude_m = msg.relative_alt * 1e-3
+        s.latitude_deg = lat * 1e-7
+        s.longitude_deg = lon * 1e-7
+        s.altitude_amsl_m = alt * 1e-3
+        s.relative_altitude_m = relative_alt * 1e-3
         s.xy_m = self.frame.geodetic_to_field(s.latitude_deg, s.longitude_deg)
-        s.set_velocity(msg.vx * 0.01, msg.vy * 0.01, msg.vz * 0.01, self.frame)
+        s.set_velocity(vx * 0.01, vy * 0.01, vz * 0.01, self.frame)
         s.position_time_s = now
-        if msg.hdg != 0xFFFF:  # UINT16_MAX: heading unknown
-            s.yaw_rad = math.radians(msg.hdg * 0.01)
+        if hdg != 0xFFFF:  # UINT16_MAX: heading unknown
+            s.yaw_rad = math.radians(hdg * 0.01)
 
     def _on_sys_status(self, msg: Any, now: float) -> None:
-        self.state.sensors_present = int(msg.onboard_control_sensors_present)
-        self.state.sensors_health = int(msg.onboard_control_sensors_health)
-        if msg.battery_remaining >= 0:
-            self.state.battery_pct = float(msg.battery_remaining)
+        self._set_sys_status(msg.onboard_control_sensors_present, msg.onboard_control_sensors_health,
+                             msg.battery_remaining)
+
+    def _on_sys_status_fields(self, fields: tuple[Any, ...], now: float) -> None:
+        self._heard(mavlink.MAVLINK_MSG_ID_SYS_STATUS, now)
+        self._set_sys_status(fields[0], fields[2], fields[6])
+
+    def _set_sys_status(self, sensors_present: int, sensors_health: int, battery_remaining: int) -> None:
+        self.state.sensors_present = int(sensors_present)
+        self.state.sensors_health = int(sensors_health)
+        if battery_remaining >= 0:
+            self.state.battery_pct = float(battery_remaining)
 
     def _on_battery(self, msg: Any, now: float) -> None:
         if msg.battery_remaining >= 0:
             self.state.battery_pct = float(msg.battery_remaining)
 
     def _on_gps(self, msg: Any, now: float) -> None:
-        self.state.gps_fix_type = int(msg.fix_type)
-        self.state.satellites = int(msg.satellites_visible)
+        self._set_gps(msg.fix_type, msg.satellites_visible)
+
+    def _on_gps_fields(self, fields: tuple[Any, ...], now: float) -> None:
+        self._heard(mavlink.MAVLINK_MSG_ID_GPS_RAW_INT, now)
+        self._set_gps(fields[1], fields[9])
+
+    def _set_gps(self, fix_type: int, satellites_visible: int) -> None:
+        self.state.gps_fix_type = int(fix_type)
+        self.state.satellites = int(satellites_visible)
 
     def _on_extended_state(self, msg: Any, now: float) -> None:
-        self.state.landed_state = LANDED_STATES.get(int(msg.landed_state), "undefined")
+        self._set_landed_state(msg.landed_state)
+
+    def _on_extended_state_fields(self, fields: tuple[Any, ...], now: float) -> None:
+        self._heard(mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, now)
+        self._set_landed_state(fields[1])
+
+    def _set_landed_state(self, landed_state: int) -> None:
+        self.state.landed_state = LANDED_STATES.get(int(landed_state), "undefined")
 
     def _on_home(self, msg: Any, now: float) -> None:
         self.state.home = (msg.latitude * 1e-7, msg.longitude * 1e-7, msg.altitude * 1e-3)
@@ -549,12 +596,12 @@ class MavlinkVehicle(Vehicle):
 
     def send_velocity_ned(self, v_north_mps: float, v_east_mps: float, v_down_mps: float, yaw_rad: float) -> None:
         self._yaw_rad = yaw_rad
-        msg = mavlink.MAVLink_set_position_target_local_ned_message(
-            int(self.clock.now() * 1000.0) & 0xFFFFFFFF, self.system_id, self.component_id,
-            mavlink.MAV_FRAME_LOCAL_NED, VELOCITY_YAW_TYPE_MASK,
-            0.0, 0.0, 0.0, v_north_mps, v_east_mps, v_down_mps, 0.0, 0.0, 0.0, yaw_rad, 0.0,
-        )
-        self.network.send(self.system_id, msg)
+        # Packed straight into the payload (wire order): the frame pymavlink's message would
+        # make, without building one per vehicle per tick.
+        payload = _SETPOINT.pack(int(self.clock.now() * 1000.0) & 0xFFFFFFFF, 0.0, 0.0, 0.0,
+                                 v_north_mps, v_east_mps, v_down_mps, 0.0, 0.0, 0.0, yaw_rad, 0.0,
+                                 VELOCITY_YAW_TYPE_MASK, self.system_id, self.component_id, mavlink.MAV_FRAME_LOCAL_NED)
+        self.network.send_payload(self.system_id, mavlink.MAVLINK_MSG_ID_SET_POSITION_TARGET_LOCAL_NED, payload)
 
     async def hold(self) -> None:
         await self.set_mode(self.autopilot.hold_mode())

@@ -1,13 +1,14 @@
 """benchmarks/fleet_loop.py's own logic: shards past MAVLink's 8-bit system ids, the joined
-fleet over them, and the attribution of profiled CPU to stages."""
+fleet over them, the attribution of profiled CPU to stages, and `--pin`'s placement."""
 
 from __future__ import annotations
 
 import asyncio
 
+import numpy as np
 import pytest
 
-from benchmarks.fleet_loop import JoinedFleet, plan_shards, scenario_with, shard_sink, stage_times
+from benchmarks.fleet_loop import JoinedFleet, judge, plan_shards, scenario_with, shard_sink, stage_times
 from fleet.cli.fly import free_base_port
 from fleet.mavlink.geo import FieldFrame
 from fleet.mavlink.link import udpin_urls
@@ -71,3 +72,43 @@ def test_library_time_goes_to_the_stage_that_called_it() -> None:
     assert times["socket reads"] == pytest.approx(0.4)
     assert times["asyncio/other"] == pytest.approx(0.05)
     assert sum(times.values()) == pytest.approx(1.45)
+
+
+def test_pin_puts_the_mission_alone_on_one_core_and_what_it_starts_on_the_others() -> None:
+    import os
+    import subprocess
+    import sys
+
+    from benchmarks.fleet_loop import Pinning
+
+    assert Pinning.plan(False) is None
+    allowed = os.sched_getaffinity(0)
+    pin = Pinning.plan(True)
+    if len(allowed) < 2:
+        assert pin is None
+        return
+    assert pin is not None and len(pin.mission) == 1
+    assert pin.mission | pin.others == allowed and not pin.mission & pin.others
+    child = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(5)"])
+    try:
+        pin.place(child.pid)
+        assert os.sched_getaffinity(child.pid) == pin.others
+    finally:
+        child.kill()
+        child.wait()
+
+
+def test_the_cpu_target_is_judged_in_ms_and_in_decodes_of_the_baseline() -> None:
+    """0.3 ms on the issue's machine is 45 decodes of 6.7 µs: a loop twice as slow on a machine
+    twice as slow meets the second and misses the first."""
+    row = judge({"vehicles": 100, "cpu_ms_per_tick": 0.6, "lateness_ms": {"p99": 10.0}}, decode_us=15.0)
+    assert row["cpu_per_tick_in_decodes"] == 40.0 and row["library_decode_us"] == 15.0
+    assert row["cpu_met"] is False and row["cpu_met_in_decodes"] is True and row["p99_met"] is True
+
+
+def test_a_large_fleet_gets_the_benchmarks_data_per_uav(benchmark: Scenario) -> None:
+    """300 UAVs emptied the 3-UAV field in 5 steps; the sensors hold K/3 times the data."""
+    big = scenario_with(benchmark, 300, 150)
+    assert big.num_uavs == 300 and big.max_steps == 150
+    assert np.allclose(big.sensor_volume_bits, benchmark.sensor_volume_bits * 100.0)
+    assert np.allclose(scenario_with(benchmark, 3, 150).sensor_volume_bits, benchmark.sensor_volume_bits)

@@ -333,3 +333,54 @@ def test_short_decode_path_gives_what_pymavlink_gives(msg: Any) -> None:
     corrupt[-1] ^= 0x01
     with pytest.raises(mavlink.MAVError):
         decode_frame(mavlink.MAVLink(None), bytes(corrupt), msg.get_msgId())
+
+
+@pytest.mark.parametrize("msg", simple_messages(), ids=lambda m: m.get_type())
+def test_field_tuples_are_the_decoded_messages_fields_in_declaration_order(msg: Any) -> None:
+    from fleet.mavlink.link import decode_fields, decode_frame
+
+    mav = mavlink.MAVLink(None, srcSystem=3, srcComponent=1)
+    for frame in (bytes(msg.pack(mav)), bytes(msg.pack(mav, force_mavlink1=True))):  # short path, pymavlink's
+        fields = decode_fields(mavlink.MAVLink(None), frame, msg.get_msgId())
+        decoded = decode_frame(mavlink.MAVLink(None), frame, msg.get_msgId())
+        assert fields == tuple(getattr(decoded, name) for name in msg.fieldnames)
+    corrupt = bytearray(msg.pack(mav))
+    corrupt[-2] ^= 0x01
+    with pytest.raises(mavlink.MAVError):
+        decode_fields(mavlink.MAVLink(None), bytes(corrupt), msg.get_msgId())
+
+
+@pytest.mark.parametrize("values", [
+    (1234, 0.0, 0.0, 0.0, 1.5, -2.25, 0.3, 0.0, 0.0, 0.0, 1.0, 0.0, 0x09C7, 7, 1, mavlink.MAV_FRAME_LOCAL_NED),
+    (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0, 0, 0, 0),  # all zero: trimmed to one byte
+    (0xFFFFFFFF, 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0, -3.1, 0.5, 0xFFFF, 255, 255, 0),  # trailing zero trimmed
+])
+async def test_a_packed_payload_goes_out_as_the_frame_pymavlinks_pack_makes(values: tuple[Any, ...]) -> None:
+    """issue 14: setpoints are packed into their payload directly; the frame on the wire, its
+    sequence number and the logged tx frame are those of the pymavlink message."""
+    cls = mavlink.MAVLink_set_position_target_local_ned_message
+    frames: list[tuple[int, str, bytes]] = []
+    async with MavlinkNetwork(["udpin://127.0.0.1:0"], ScaledClock(1.0),
+                              frame_sink=lambda s, d, f, t: frames.append((s, d, f))) as net:
+        peer = RawPeer(7, net.links[0].local_port)
+        peer.heartbeat()
+        await asyncio.sleep(0.2)
+        peer.received()  # our greeting HEARTBEAT
+        reference = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        reference.seq = net.links[0]._tx.seq
+        expected = [cls(*(values[cls.ordered_fieldnames.index(name)] for name in cls.fieldnames)).pack(reference)]
+        reference.seq += 1
+        expected.append(mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3).pack(reference))
+        net.send_payload(7, cls.id, cls.unpacker.pack(*values))
+        net.send(7, mavlink.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
+        await asyncio.sleep(0.1)
+        got = []
+        while True:
+            try:
+                got.append(peer.sock.recv(65536))
+            except BlockingIOError:
+                break
+        stats = net.stats(7)
+    assert got == expected
+    assert [f for s, d, f in frames if d == "tx"][-2:] == expected
+    assert stats["tx_messages"] >= 3 and stats["tx_bytes"] >= sum(len(f) for f in expected)
