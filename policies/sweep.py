@@ -2,7 +2,8 @@
 
 Every combination of the `[grid]` lists is one run of the trainer (`policies.train.train`)
 into `OUT/runs/<run-id>/` (its metrics.csv, eval.csv, summary.json, last.pt, best.pt). By
-default the sweep starts an embedded Ray on this machine with one task per core; with
+default the sweep starts an embedded Ray on this machine with one task per core (its workers at
+niceness 0, not Ray's default 15, so that other busy processes do not starve the runs); with
 `--address` it submits the same tasks to an existing Ray cluster (whose nodes need this
 project's dependencies installed, and OUT on a filesystem they all write; the code of `sim`
 and `policies` is shipped with the job). Where the cluster has GPUs, each task takes one.
@@ -302,6 +303,10 @@ def _start_ray(address: str | None, cpus_per_task: int) -> tuple[int, int]:
     import sim
 
     if address is None:
+        # The runs are the work here, not background chores: at Ray's default worker niceness
+        # (15) any other busy process on the machine starves them (beside two CPU-bound
+        # processes the suite's two-run sweep did not finish in 400 s). A value the user set wins.
+        os.environ.setdefault("RAY_worker_niceness", "0")
         ray.init(num_cpus=os.cpu_count(), include_dashboard=False, logging_level=logging.WARNING, log_to_driver=False)
     else:
         # The cluster runs this checkout's sim and policies; their dependencies must be installed there.
