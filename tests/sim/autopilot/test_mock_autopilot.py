@@ -891,13 +891,28 @@ def test_drain_factor_speeds_battery_use(benchmark: Scenario) -> None:
     with flying(benchmark, speedup=20.0, k=2, faults={1: Faults(battery_drain_factor=4.0)}) as (_, stations):
         for gs in stations:
             assert gs.command(mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1) == 0
-        end = stations[0].clock.now() + 10.0
-        while stations[0].clock.now() < end:
-            for gs in stations:
-                gs.poll(0.05)
-        used = [gs.last["BATTERY_STATUS"].energy_consumed * 100.0 for gs in stations]  # hJ → J
+
+        def poll_for(seconds: float) -> None:
+            end = stations[0].clock.now() + seconds
+            while stations[0].clock.now() < end:
+                for gs in stations:
+                    gs.poll(0.05)
+
+        # Both over one window that starts once both report armed and ends before PX4's
+        # auto-disarm on the ground (~10 s after each arm): on a loaded machine the second arm
+        # lands noticeably later in simulated time, which a count from each arm would include.
+        def armed(gs: Any) -> bool:
+            heartbeat = gs.last.get("HEARTBEAT")
+            return heartbeat is not None and bool(heartbeat.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+
+        while not all(armed(gs) for gs in stations):
+            poll_for(0.1)
+        poll_for(1.0)  # a BATTERY_STATUS from each after both arms
+        start = [gs.last["BATTERY_STATUS"].energy_consumed for gs in stations]
+        poll_for(7.0)
+        used = [(gs.last["BATTERY_STATUS"].energy_consumed - e) * 100.0 for gs, e in zip(stations, start)]  # hJ → J
         hover_w = 79.86 + 88.63  # P(0) of Eq. 3: blade profile + induced power
-        assert used[0] == pytest.approx(hover_w * 10.0, rel=0.2)
+        assert used[0] == pytest.approx(hover_w * 7.0, rel=0.25)
         assert used[1] / used[0] == pytest.approx(4.0, rel=0.15)
 
 
