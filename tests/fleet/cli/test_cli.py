@@ -56,7 +56,9 @@ def test_map_completes_the_default_ids() -> None:
 @pytest.mark.slow
 def test_fly_json_completes_and_writes_plot_and_log(tmp_path: Path) -> None:
     plot, log = tmp_path / "map.png", tmp_path / "flight.mcap"
-    r = run("fly", BENCHMARK, "--policy", "planner", "--speedup", "8", "--landing", "land", "--json",
+    # 5× as `make demo` flies: at 8× a machine busy with two CPU hogs and a second test suite
+    # left the loop so many slots behind that the mission reached T_max before completing.
+    r = run("fly", BENCHMARK, "--policy", "planner", "--speedup", "5", "--landing", "land", "--json",
             "--plot", str(plot), "--log", str(log))
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout)
