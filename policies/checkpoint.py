@@ -271,13 +271,21 @@ def load_policy(spec: str, scenario: Scenario) -> Policy:
                 f"(shipped: {shipped}); train one with `agrifleet train` or pass --policy PATH or --policy planner"
             )
         return policy_from_file(PRETRAINED_DIR / f"{name}.pt", scenario)
-    path = Path(spec)
-    if path.suffix != ".pt" and (PRETRAINED_DIR / f"{spec}.pt").is_file():
-        return policy_from_file(PRETRAINED_DIR / f"{spec}.pt", scenario)
-    if path.is_file() or path.is_dir():
-        return policy_from_file(path, scenario)  # a directory gets read_checkpoint's own message
-    shipped = ", ".join(shipped_checkpoints()) or "none"
-    raise CheckpointError(f"--policy {spec!r}: no such file, and not 'planner', 'default' or a shipped name ({shipped})")
+    return policy_from_file(checkpoint_file(spec, "--policy", also="'planner', 'default' or "), scenario)
+
+
+def checkpoint_file(spec: str, option: str, also: str = "") -> Path:
+    """The file an option's SPEC names: a shipped checkpoint's name (e.g. matrs-benchmark-10mb, a
+    file stem in policies/pretrained/) or a path. A directory is returned as it is, for
+    read_checkpoint's own message. Raises CheckpointError naming `option` and what is shipped;
+    `also` lists the option's other accepted words."""
+    shipped = PRETRAINED_DIR / f"{spec}.pt"
+    if Path(spec).suffix != ".pt" and shipped.is_file():
+        return shipped
+    if Path(spec).exists():
+        return Path(spec)
+    names = ", ".join(shipped_checkpoints()) or "none"
+    raise CheckpointError(f"{option} {spec!r}: no such file, and not {also}a shipped name ({names})")
 
 
 def policy_identity(policy: Policy) -> dict[str, Any]:

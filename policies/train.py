@@ -42,16 +42,14 @@ import torch
 import sim
 from policies.buffer import Batch, ReplayBuffer, mixed_batch
 from policies.checkpoint import (
-    PRETRAINED_DIR,
     CheckpointError,
     LearnedPolicy,
     actor_kind,
-    check_shape,
+    checkpoint_file,
     policy_from_file,
     read_checkpoint,
     recorded_dynamics,
     save_checkpoint,
-    shipped_checkpoints,
     trained_name,
 )
 from policies.config import SAC_CRITICS, TrainConfig, config_from_dict, make_config
@@ -67,23 +65,21 @@ def make_learner(config: TrainConfig, scenario: Scenario, device: torch.device) 
     return cls(config.algorithm, config, scenario.num_uavs, scenario.obs_dim, device)
 
 
-def warm_start(learner: SACLearner | DDPGLearner, path: Path, scenario: Scenario, config: TrainConfig) -> None:
-    """Load `path`'s actors into `learner` (fine-tuning a trained policy, e.g. the ideal
+def warm_start(learner: SACLearner | DDPGLearner, start: LearnedPolicy, config: TrainConfig) -> None:
+    """Load `start`'s actors into `learner` (fine-tuning a trained policy, e.g. the ideal
     response's checkpoint on a fitted one); the critics start fresh. Refuses, naming what
-    differs, a checkpoint of another scenario shape, actor kind or width."""
-    payload = read_checkpoint(path)
-    check_shape(payload, scenario, str(path))
-    actor = payload["actor"]
+    differs, another actor kind or width (policy_from_file has checked the scenario shape)."""
     want = actor_kind(learner.actors)
-    if actor.get("kind") != want:
-        raise CheckpointError(f"--init {path}: holds {actor.get('kind')} actors ({payload['algorithm']}), "
+    if actor_kind(start.actors) != want:
+        raise CheckpointError(f"--init {start.source_path}: holds {actor_kind(start.actors)} actors ({start.algorithm}), "
                               f"but {config.algorithm} trains {want} ones")
-    if int(actor["width"]) != config.actor_width:
-        raise CheckpointError(f"--init {path}: actor width {actor['width']}, but the {config.preset} preset "
+    width = int(start.actors.trunk.fc1.weight.shape[-1])
+    if width != config.actor_width:
+        raise CheckpointError(f"--init {start.source_path}: actor width {width}, but the {config.preset} preset "
                               f"trains width {config.actor_width}")
-    learner.actors.load_state_dict(actor["state_dict"])
+    learner.actors.load_state_dict(start.actors.state_dict())
     if isinstance(learner, DDPGLearner):
-        learner.target_actors.load_state_dict(actor["state_dict"])
+        learner.target_actors.load_state_dict(start.actors.state_dict())
 
 
 def resolve_device(name: str) -> torch.device:
@@ -231,8 +227,10 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
 
     learner = make_learner(config, scenario, dev)
     progress = Progress()
-    if config.init_checkpoint and not resume:
-        warm_start(learner, Path(config.init_checkpoint), scenario, config)
+    # Read once: the actors it starts from, and (with demonstrations) the policy that demonstrates.
+    start = policy_from_file(config.init_checkpoint, scenario) if config.init_checkpoint else None
+    if start is not None and not resume:
+        warm_start(learner, start, config)
     if resume:
         payload = read_checkpoint(out / "last.pt")
         if "learner" not in payload:
@@ -252,9 +250,8 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
     if config.demo_episodes > 0:
         # RLPD's offline half of every batch: the planner's flights (flown again on --resume, like 𝒟 refilled).
         # A fine-tuned run is demonstrated by the policy it starts from (policies.demonstrations).
-        demonstrator = policy_from_file(config.init_checkpoint, scenario) if config.init_checkpoint else None
         demos = demonstration_buffer(scenario, config.demo_episodes, num_envs=config.num_envs, seed=config.seed,
-                                     start_jitter_m=config.start_jitter_m, device=dev, demonstrator=demonstrator)
+                                     start_jitter_m=config.start_jitter_m, device=dev, demonstrator=start)
         if not resume and isinstance(learner, SACLearner):
             for _ in range(config.bc_pretrain_updates):
                 learner.behaviour_clone(demos.sample(config.batch_size))
@@ -448,17 +445,6 @@ def dynamics_spread_option(spread: float | None, scenario: Scenario) -> float | 
     return spread
 
 
-def init_checkpoint_path(spec: str) -> Path:
-    """`--init SPEC`: a checkpoint path or a shipped name (e.g. matrs-benchmark-10mb)."""
-    shipped = PRETRAINED_DIR / f"{spec}.pt"
-    if Path(spec).suffix != ".pt" and shipped.is_file():
-        return shipped
-    if not Path(spec).is_file():
-        raise CheckpointError(f"--init {spec}: no such checkpoint file, and not a shipped name "
-                              f"({', '.join(shipped_checkpoints()) or 'none'})")
-    return Path(spec)
-
-
 def cli_main(args: argparse.Namespace) -> int:
     """`agrifleet train SCENARIO --algo A [--preset paper|cpu] [--seed S] [--episodes M] [--out DIR] [--resume DIR]
     [--dynamics px4|ardupilot|FILE] [--dynamics-spread FRACTION]`.
@@ -501,7 +487,7 @@ def cli_main(args: argparse.Namespace) -> int:
         if init is not None:
             # The actors are already what cloning would make them: the demonstrations (if the
             # preset has any) are their own flights, and the BC term anchors them there.
-            overrides.update(init_checkpoint=str(init_checkpoint_path(init)), bc_pretrain_updates=0)
+            overrides.update(init_checkpoint=str(checkpoint_file(init, "--init")), bc_pretrain_updates=0)
         config = make_config(args.preset, **overrides)
         # A randomised run gets its own default folder beside the nominal one (…-px4-spread0.3-cpu-s0).
         randomised = f"-spread{config.dynamics_spread:g}" if config.dynamics_spread > 0.0 else ""
