@@ -21,6 +21,11 @@ own mock process (`agrifleet mock --first-vehicle`, ids 1..n on its own ports) a
     .venv/bin/python benchmarks/fleet_loop.py --vehicles 30 --profile    # CPU per stage
     .venv/bin/python benchmarks/fleet_loop.py --backend mavsdk --loop uvloop
     .venv/bin/python benchmarks/fleet_loop.py --vehicles 300 --pin          # fleet alone on one core
+    .venv/bin/python benchmarks/fleet_loop.py --vehicles 30 --mock-streams sitl [--trim-streams]
+
+`--mock-streams sitl` makes each mock PX4 send what PX4 SITL sends on its API port (~220
+frames/s, 5× the mocks' own set); `--trim-streams` flies as `fly --trim-streams`, which stops
+every stream the mission does not read; `rx/veh/s` is what the fleet then received.
 """
 
 from __future__ import annotations
@@ -51,7 +56,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from fleet.cli.fly import _mavlink_sink, _open_fleet, event_loop_factory, free_base_port
+from fleet.cli.fly import mavlink_sink, open_fleet, event_loop_factory, free_base_port
 from fleet.log.flight_log import FlightLog
 from fleet.mavlink.geo import FieldFrame
 from fleet.mavlink.link import udpin_urls
@@ -117,9 +122,9 @@ def plan_shards(count: int, per_shard: int, base_port: int) -> list[Shard]:
     return shards
 
 
-def mock_command(shard: Shard) -> list[str]:
+def mock_command(shard: Shard, streams: str = "default") -> list[str]:
     return [sys.executable, "-m", "fleet.cli.main", "mock", str(SCENARIO), "--vehicles", str(shard.count),
-            "--first-vehicle", str(shard.first), "--base-port", str(shard.base_port)]
+            "--first-vehicle", str(shard.first), "--base-port", str(shard.base_port), "--streams", streams]
 
 
 class _ShardVehicle:
@@ -316,13 +321,13 @@ def profile_table(times: dict[str, float], cpu_s: float, vehicle_ticks: int) -> 
 
 async def measure(count: int, steps: int, policy_spec: str, backend: str = "mavlink", log: bool = True,
                   profile: bool = False, per_shard: int = SHARD_VEHICLES, verbose: bool = False,
-                  pin: Pinning | None = None) -> dict[str, Any]:
+                  pin: Pinning | None = None, mock_streams: str = "default", trim: bool = False) -> dict[str, Any]:
     scenario = scenario_with(load_scenario(SCENARIO), count, steps)
     policy = load_policy(policy_spec, scenario)
     shards = plan_shards(count, per_shard, free_base_port(count))
-    with tempfile.TemporaryDirectory(prefix="fleet-loop-") as tmp, running_mocks(shards, Path(tmp), pin) as mocks:
+    with tempfile.TemporaryDirectory(prefix="fleet-loop-") as tmp, running_mocks(shards, Path(tmp), pin, mock_streams) as mocks:
         row = await fly(scenario, policy, shards, backend, Path(tmp) / "flight.mcap" if log else None, profile, verbose,
-                        pin)
+                        pin, trim)
         row["mock_processes"] = len(shards)
         row["mock_cpu_pct_of_core"] = 100.0 * sum(process_cpu_s(p.pid) for p in mocks) / max(row.pop("_wall_since_start"), 1e-9)
         dead = [p for p in mocks if p.poll() is not None]
@@ -330,17 +335,18 @@ async def measure(count: int, steps: int, policy_spec: str, backend: str = "mavl
             row["mock_errors"] = [Path(tmp, f"mock-{s.first}.err").read_text()[-400:] for s, p in zip(shards, mocks)
                                   if p.poll() is not None]
     row.update(vehicles=count, policy=getattr(policy, "name", policy_spec), backend=backend,
-               pinned=None if pin is None else pin.describe())
+               pinned=None if pin is None else pin.describe(), mock_streams=mock_streams, trim_streams=trim)
     return row
 
 
 @contextlib.contextmanager
-def running_mocks(shards: list[Shard], tmp: Path, pin: Pinning | None = None) -> Iterator[list[subprocess.Popen[bytes]]]:
+def running_mocks(shards: list[Shard], tmp: Path, pin: Pinning | None = None,
+                  streams: str = "default") -> Iterator[list[subprocess.Popen[bytes]]]:
     procs = []
     try:
         for shard in shards:
             with open(tmp / f"mock-{shard.first}.err", "wb") as err:
-                procs.append(subprocess.Popen(mock_command(shard), stdout=subprocess.DEVNULL, stderr=err, cwd=ROOT))
+                procs.append(subprocess.Popen(mock_command(shard, streams), stdout=subprocess.DEVNULL, stderr=err, cwd=ROOT))
             if pin is not None:
                 pin.place(procs[-1].pid)
         yield procs
@@ -352,8 +358,13 @@ def running_mocks(shards: list[Shard], tmp: Path, pin: Pinning | None = None) ->
 
 
 async def fly(scenario: Scenario, policy: Any, shards: list[Shard], backend: str, log_path: Path | None,
-              profile: bool, verbose: bool = False, pin: Pinning | None = None) -> dict[str, Any]:
+              profile: bool, verbose: bool = False, pin: Pinning | None = None, trim: bool = False) -> dict[str, Any]:
     marks: dict[str, tuple[float, float]] = {}
+    received: dict[str, int] = {}
+    fleet: Any = None
+
+    def frames_received() -> int:
+        return sum(int(fleet.link_stats(k + 1)["rx_messages"]) for k in range(scenario.num_uavs))
     profiler = cProfile.Profile(time.process_time) if profile else None
     started = time.perf_counter()
 
@@ -362,17 +373,19 @@ async def fly(scenario: Scenario, policy: Any, shards: list[Shard], backend: str
             who = f"uav{event.vehicle} " if event.vehicle is not None else ""
             print(f"[{time.perf_counter() - started:7.1f} s] {who}{event.kind}: {event.message}", file=sys.stderr, flush=True)
         if event.kind == "mission":
+            received["start"] = frames_received()
             marks["start"] = (time.perf_counter(), time.process_time())
             if profiler is not None:
                 profiler.enable()
         elif event.kind in ("complete", "timeout", "energy", "stopped") and "end" not in marks:
             marks["end"] = (time.perf_counter(), time.process_time())
+            received["end"] = frames_received()
             if profiler is not None:
                 profiler.disable()
 
     clock = ScaledClock(1.0)
     frame = FieldFrame(scenario.origin)
-    config = MissionConfig(landing="land", discovery_timeout_s=MOCK_START_S, preflight_timeout_s=60.0)
+    config = MissionConfig(landing="land", discovery_timeout_s=MOCK_START_S, preflight_timeout_s=60.0, trim_streams=trim)
     try:
         async with contextlib.AsyncExitStack() as stack:
             log = None
@@ -381,8 +394,8 @@ async def fly(scenario: Scenario, policy: Any, shards: list[Shard], backend: str
                     FlightLog(log_path, scenario, policy_identity(policy), ["benchmarks/fleet_loop.py"]))
                 if pin is not None and log.writer_pid is not None:
                     pin.place(log.writer_pid)
-            sink = None if log is None else _mavlink_sink(log, {k + 1: k for k in range(scenario.num_uavs)})
-            parts = [(s, _open_fleet(backend, udpin_urls("127.0.0.1", s.base_port, s.count), frame, clock, "auto",
+            sink = None if log is None else mavlink_sink(log, {k + 1: k for k in range(scenario.num_uavs)})
+            parts = [(s, open_fleet(backend, udpin_urls("127.0.0.1", s.base_port, s.count), frame, clock, "auto",
                                      shard_sink(sink, s))) for s in shards]
             fleet = parts[0][1] if len(parts) == 1 else JoinedFleet(parts)
             await stack.enter_async_context(fleet)
@@ -397,6 +410,8 @@ async def fly(scenario: Scenario, policy: Any, shards: list[Shard], backend: str
         "loop_s": wall, "ticks": len(result.ticks), "lateness_ms": result.summary.tick_lateness_ms,
         "cpu_pct_of_core": 100.0 * cpu / wall, "cpu_pct_per_vehicle": 100.0 * cpu / wall / scenario.num_uavs,
         "cpu_ms_per_tick": 1000.0 * cpu / ticks,
+        # Frames the fleet received per vehicle and second of policy loop (what it had to read or skip).
+        "rx_frames_per_vehicle_s": (received["end"] - received["start"]) / wall / scenario.num_uavs,
         "completion_steps": result.summary.completion_steps,
         # Ticks where the loop, not the policy, chose the setpoint (late: 'stale', 'stalled';
         # no fresh position: 'frozen'): cheap ticks, so a loaded run shows low CPU per tick.
@@ -445,11 +460,12 @@ def print_table(rows: list[dict[str, Any]], steps: int) -> None:
     first = rows[0]
     print(f"fleet loop, δt = 0.1 s, mocks in other processes, policy {first['policy']}, backend {first['backend']}, "
           f"{steps} steps, log {'on' if first.get('log_bytes') is not None else 'off'}, "
-          f"{'pinned: ' + first['pinned'] if first.get('pinned') else 'not pinned'}")
+          f"{'pinned: ' + first['pinned'] if first.get('pinned') else 'not pinned'}, mock streams {first['mock_streams']}"
+          f"{', trimmed' if first['trim_streams'] else ''}")
     print(f"baseline: pymavlink decodes one GLOBAL_POSITION_INT frame in {first['library_decode_us']:.2f} µs here "
           f"({ISSUE_DECODE_US:g} µs where the targets were set)")
     print(f"{'vehicles':>8} {'p50 ms':>8} {'p99 ms':>8} {'max ms':>8} {'CPU %core':>10} {'ms/veh-tick':>11} "
-          f"{'mocks %core':>11} {'log MB':>7}  targets")
+          f"{'rx/veh/s':>8} {'mocks %core':>11} {'log MB':>7}  targets")
     for r in rows:
         if "error" in r:
             print(f"{r['vehicles']:>8}  not run: {r['error']}")
@@ -466,7 +482,7 @@ def print_table(rows: list[dict[str, Any]], steps: int) -> None:
                             f"({r['cpu_per_tick_in_decodes']:.0f})")
         log_mb = f"{r['log_bytes'] / 1e6:7.1f}" if r.get("log_bytes") is not None else f"{'—':>7}"
         print(f"{r['vehicles']:>8} {lt['p50']:>8.2f} {lt['p99']:>8.2f} {lt['max']:>8.2f} {r['cpu_pct_of_core']:>10.1f} "
-              f"{r['cpu_ms_per_tick']:>11.3f} {r['mock_cpu_pct_of_core']:>11.0f} {log_mb}  {'; '.join(verdicts) or '—'}")
+              f"{r['cpu_ms_per_tick']:>11.3f} {r['rx_frames_per_vehicle_s']:>8.1f} {r['mock_cpu_pct_of_core']:>11.0f} {log_mb}  {'; '.join(verdicts) or '—'}")
     for r in rows:
         if "profile" in r:
             print(f"\nCPU per stage at {r['vehicles']} vehicles (cProfile on process time, its overhead included)")
@@ -488,6 +504,9 @@ def main() -> None:
     parser.add_argument("--verbose", action="store_true", help="the mission's events on stderr as they happen")
     parser.add_argument("--pin", action="store_true",
                         help="this process alone on one core, the mocks and the log writer on the others (≥ 2 cores)")
+    parser.add_argument("--mock-streams", choices=["default", "sitl"], default="default",
+                        help="the mocks' PX4 stream set: theirs, or all PX4 SITL sends on its API port (~220 frames/s)")
+    parser.add_argument("--trim-streams", action="store_true", help="fly as `fly --trim-streams`: stop the streams not read")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args()
     torch.set_num_threads(1)
@@ -503,7 +522,7 @@ def main() -> None:
     for n in counts:
         with asyncio.Runner(loop_factory=event_loop_factory(args.loop)) as runner:
             row = runner.run(measure(n, steps, args.policy, args.backend, not args.no_log, args.profile, args.shard,
-                                     args.verbose, pin))
+                                     args.verbose, pin, args.mock_streams, args.trim_streams))
         row["loop"] = args.loop
         rows.append(judge(row, decode_us))
         # One line per row as it ends (a 300-vehicle row takes minutes); stdout stays the result.

@@ -74,6 +74,9 @@ def add_fly_arguments(fly: argparse.ArgumentParser) -> None:
     fly.add_argument("--no-set-limits", action="store_true",
                      help="leave the autopilots' horizontal speed limit (MPC_XY_VEL_MAX, WPNAV_SPEED) as it is "
                           "instead of setting it to the scenario's v_max for the flight")
+    fly.add_argument("--trim-streams", action="store_true",
+                     help="stop every autopilot stream the mission does not read (PX4 SITL: ~220 → ~35 frames/s "
+                          "per vehicle): less CPU and link load for large fleets; the log keeps fewer raw frames")
     fly.add_argument("--real", action="store_true", help="required with --connect: these are real aircraft")
     fly.add_argument("--yes", action="store_true", help="skip the typed confirmation of --real")
 
@@ -93,7 +96,7 @@ def mission_config(args: argparse.Namespace) -> MissionConfig:
     """The mission's thresholds from `fly`'s options (defaults where an option is not given)."""
     from fleet.mission.config import MissionConfig
 
-    config = MissionConfig(landing=args.landing, set_speed_limits=not args.no_set_limits)
+    config = MissionConfig(landing=args.landing, set_speed_limits=not args.no_set_limits, trim_streams=args.trim_streams)
     if args.preflight_timeout is not None:
         config = dataclasses.replace(config, preflight_timeout_s=args.preflight_timeout)
     if args.link_latency is not None:
@@ -197,6 +200,8 @@ def cli_main(args: argparse.Namespace) -> int:
         parse_mqtt_url(args.mqtt)
     if args.foxglove is not None and args.no_log:
         raise UsageError("--foxglove serves what the flight log writes: drop --no-log")
+    if args.trim_streams and args.backend == "mavsdk":
+        raise UsageError("--trim-streams is for the pymavlink backend: MAVSDK's plugins read streams the mission does not")
     real = args.connect is not None
     if real:
         for url in args.connect:
@@ -278,9 +283,9 @@ async def _fly(args: argparse.Namespace, scenario: Scenario, policy: Any, system
                 if log.foxglove_url is not None:
                     print(f"foxglove: {log.foxglove_url}", file=sys.stderr, flush=True)
             mqtt = await stack.enter_async_context(MqttTelemetry(args.mqtt, prefix=args.mqtt_prefix, vehicles=names))
-            sink = None if log is None else _mavlink_sink(log, system_ids or {k + 1: k for k in range(scenario.num_uavs)})
+            sink = None if log is None else mavlink_sink(log, system_ids or {k + 1: k for k in range(scenario.num_uavs)})
 
-            fleet = await stack.enter_async_context(_open_fleet(args.backend, urls, frame, clock, autopilot, sink))
+            fleet = await stack.enter_async_context(open_fleet(args.backend, urls, frame, clock, autopilot, sink))
             mission = Mission(scenario, policy, fleet, clock, config, system_ids, log=log, mqtt=mqtt,
                               echo=_print_event)
             result = await _run_interruptible(mission)
@@ -328,7 +333,7 @@ async def _start_sitl(stack: contextlib.AsyncExitStack, args: argparse.Namespace
     return firmware.urls
 
 
-def _mavlink_sink(log: Any, to_uav: dict[int, int]) -> Any:
+def mavlink_sink(log: Any, to_uav: dict[int, int]) -> Any:
     """Raw frames of the mission's vehicles into the log, by UAV index (others are not ours)."""
     def sink(system_id: int, direction: str, raw: bytes, time_s: float) -> None:
         k = to_uav.get(system_id)
@@ -343,7 +348,9 @@ def _print_event(event: Any) -> None:
     print(f"[{event.time_s:8.2f} s] {who}{event.kind}: {event.message}", file=sys.stderr, flush=True)
 
 
-def _open_fleet(backend: str, urls: list[str], frame: FieldFrame, clock: ScaledClock, autopilot: str, sink: Any) -> Any:
+def open_fleet(backend: str, urls: list[str], frame: FieldFrame, clock: ScaledClock, autopilot: str, sink: Any) -> Any:
+    """The `Fleet` over `urls` through `backend` ('pymavlink' or 'mavsdk'; MAVSDK logs no raw
+    frames, so `sink` is for pymavlink only); `fly` and `benchmarks/fleet_loop.py` share it."""
     if backend == "mavsdk":
         from fleet.mavlink.mavsdk_backend import MavsdkFleet
 

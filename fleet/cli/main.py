@@ -123,6 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
                       help="with --tcp: open the ports S simulated seconds after start, as a booting SITL")
     mock.add_argument("--ekf-startup-s", type=float, default=None, metavar="S",
                       help="seconds from boot until the estimator is ready (default: px4 0, ardupilot 5; SITL ~42)")
+    mock.add_argument("--streams", choices=["default", "sitl"], default="default",
+                      help="px4: stream from boot the mock's modest set (default) or all that PX4 SITL sends on its API port (~220 frames/s)")
     mock.add_argument("--gcs", default=None, metavar="HOST:PORT", help="second link per vehicle, e.g. 127.0.0.1:14550")
     mock.add_argument("--speedup", type=cli_args.speedup, default=1.0, metavar="X", help="simulated seconds per real second")
     mock.add_argument("--loss", type=float, default=0.0, metavar="PCT", help="packet loss, percent, each direction")

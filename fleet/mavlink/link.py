@@ -88,6 +88,10 @@ DISCOVERY_IDS = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT})
 """What a system without a subscriber needs decoded: its HEARTBEAT makes it a vehicle."""
 
 
+MAX_FOREIGN_IDS = 64
+"""How many unknown message ids a system's stats remember."""
+
+
 class LinkError(RuntimeError):
     """A MAVLink connection cannot be opened or has failed; the message names the URL."""
 
@@ -152,6 +156,9 @@ class SystemStats:
     tx_bytes: int = 0
     rx_lost: int = 0
     """Frames missing from the sender's sequence numbers (per component)."""
+    foreign_ids: set[int] = field(default_factory=set)
+    """Ids of the frames heard that the dialect does not know (PX4's CURRENT_MODE, EVENT, …):
+    streams a client may still stop (`MavlinkVehicle.request_streams(trim=True)`)."""
     _last_seq: dict[int, int] = field(default_factory=dict, repr=False)
 
     def count_rx(self, component: int, seq: int, size: int) -> None:
@@ -560,6 +567,8 @@ class MavlinkLink:
             self._peer_of_system[system] = peer
             if self._on_skipped is not None:
                 self._on_skipped(system, msgid, now)
+        elif len(stats.foreign_ids) < MAX_FOREIGN_IDS:  # bounded: garbage can look like any id
+            stats.foreign_ids.add(msgid)
         return True
 
     def send(self, msg: Any, system_id: int | None = None) -> None:
@@ -808,6 +817,10 @@ class MavlinkNetwork:
                 total.tx_bytes += s.tx_bytes
                 total.rx_lost += s.rx_lost
         return total.to_json()
+
+    def foreign_ids(self, system_id: int) -> set[int]:
+        """Ids the dialect does not know that this system's frames carried (`SystemStats.foreign_ids`)."""
+        return set().union(*(link.stats[system_id].foreign_ids for link in self.links if system_id in link.stats))
 
     @property
     def parse_errors(self) -> int:

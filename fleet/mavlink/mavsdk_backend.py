@@ -295,14 +295,15 @@ class MavsdkVehicle(Vehicle):
                     raise CommandError(self.name, label, f"{exc}" + (f" ({text})" if text else "")) from None
                 await self.clock.sleep(1.0)
 
-    async def request_streams(self) -> list[str]:
+    async def request_streams(self, trim: bool = False) -> list[str]:
         """The dialect's telemetry rates (`Autopilot.streams_hz`, as the pymavlink backend sets
         them) as SET_MESSAGE_INTERVAL through MavlinkDirect, after MAVSDK's own position and
         velocity rates: ArduCopter streams nothing on a link until asked (GCS_Common.cpp's
         streams start at rate 0 on SITL's TCP ports), and MAVSDK asks it for none of GPS_RAW_INT,
         SYS_STATUS, BATTERY_STATUS or EKF_STATUS_REPORT, which preflight reads. Returns the
-        refusals, one line each."""
-        refused = []
+        refusals, one line each. `trim` is refused: MAVSDK's own plugins read streams the
+        mission does not (ATTITUDE_QUATERNION, ...), so none is stopped."""
+        refused = [f"{self.name}: streams not trimmed: the mavsdk backend keeps what MAVSDK reads"] if trim else []
         t = self._telemetry
         for label, call in (("position rate", lambda: t.set_rate_position(20.0)),
                             ("velocity rate", lambda: t.set_rate_velocity_ned(20.0))):

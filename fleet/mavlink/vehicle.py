@@ -145,8 +145,9 @@ class Vehicle(Protocol):
     def not_armable_reason(self) -> str | None:
         """None when the autopilot reports itself ready to arm, else why not."""
 
-    async def request_streams(self) -> list[str]:
-        """Ask for the telemetry the mission needs; returns the requests that were refused."""
+    async def request_streams(self, trim: bool = False) -> list[str]:
+        """Ask for the telemetry the mission needs (with `trim`, and stop every stream it does
+        not read); returns the requests that were refused."""
 
     async def read_param(self, name: str, retries: int | None = None) -> ParamValue:
         """A parameter's value as the firmware types it (int unless REAL32); CommandError when
@@ -235,6 +236,9 @@ class MavlinkVehicle(Vehicle):
         self._streams: dict[int, tuple[float, int]] = {}
         """Requested and accepted streams: message id → (rate in Hz, requests sent)."""
         self._stream_watch: asyncio.Task[None] | None = None
+        self._trim = False
+        self._stopped: set[int] = set()
+        """Streams asked to stop (`request_streams(trim=True)`), each once."""
         self._yaw_rad = 0.0
         # Every message the vehicle (and through it the mission, preflight and the parameter
         # protocol) reads; the link decodes these ids only and skips the rest by header.
@@ -515,12 +519,29 @@ class MavlinkVehicle(Vehicle):
         await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, 1e6 / rate_hz,
                            name=f"set interval of message {message_id}")
 
-    async def request_streams(self) -> list[str]:
+    async def _stop_stream(self, message_id: int) -> None:
+        await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, -1.0,
+                           name=f"stop message {message_id}")
+
+    async def request_streams(self, trim: bool = False) -> list[str]:
         """Set every stream rate of the dialect (one SET_MESSAGE_INTERVAL in flight at a time);
-        then, while the vehicle lives, request again a stream that was accepted and does not come."""
+        then, while the vehicle lives, request again a stream that was accepted and does not come.
+
+        `trim`: stop (interval −1, which PX4's `mavlink_receiver.cpp` set_message_interval and
+        ArduPilot's `GCS_Common.cpp` both take as "do not send") the dialect's streams this
+        vehicle does not read, and, as `_watch_streams` hears them, every other id the vehicle
+        streams unread, known to the dialect or not: PX4 SITL's API port sends ~220 frames/s
+        of which the mission reads ~30 (HIGHRES_IMU and ATTITUDE_QUATERNION at 50 Hz,
+        ODOMETRY at 30, ...). A stop that is refused (an id that is no stream) is not retried."""
         refused: list[str] = []
         requested_at = self.clock.now()
+        self._trim = trim
         for message_id, rate_hz in self.autopilot.streams_hz().items():
+            if trim and message_id not in self.message_ids:
+                self._stopped.add(message_id)
+                with contextlib.suppress(CommandError):
+                    await self._stop_stream(message_id)
+                continue
             try:
                 await self._request_stream(message_id, rate_hz)
             except CommandError as exc:
@@ -535,6 +556,11 @@ class MavlinkVehicle(Vehicle):
     async def _watch_streams(self) -> None:
         while True:
             await self.clock.sleep(STREAM_GRACE_S / 2)
+            if self._trim:
+                for message_id in sorted(self._unread_streams()):
+                    self._stopped.add(message_id)
+                    with contextlib.suppress(CommandError):
+                        await self._stop_stream(message_id)
             now = self.clock.now()
             for message_id, (rate_hz, sent) in list(self._streams.items()):
                 if now - self._heard_s[message_id] <= max(3.0 / rate_hz, STREAM_GRACE_S):
@@ -546,6 +572,11 @@ class MavlinkVehicle(Vehicle):
                 self._heard_s[message_id] = now  # give the new request its own grace
                 with contextlib.suppress(CommandError):
                     await self._request_stream(message_id, rate_hz)
+
+    def _unread_streams(self) -> set[int]:
+        """Ids heard from the vehicle that it does not read and that were not stopped yet."""
+        heard = set(self._heard_s) | self.network.foreign_ids(self.system_id)
+        return heard - self.message_ids - self._stopped
 
     async def close(self) -> None:
         """Stop watching the streams."""

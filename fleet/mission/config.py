@@ -42,6 +42,10 @@ class MissionConfig:
     publish costs ~0.2 ms of CPU, the largest share of the loop after the policy."""
     progress_every_steps: int = 10
     geofence_margin_m: float = 2.0
+    trim_streams: bool = False
+    """Stop every autopilot stream the mission does not read (`MavlinkVehicle.request_streams`):
+    less to receive and parse per vehicle (PX4 SITL: ~220 → ~35 frames/s), at the price of
+    those messages in the flight log's raw frames."""
     set_speed_limits: bool = True
     """Set each autopilot's horizontal speed limit to the scenario's v_max before take-off and
     restore it after landing (`fly --no-set-limits` leaves the firmware's parameters alone)."""

@@ -330,7 +330,7 @@ class Mission:
         self.policy.reset()
 
     async def _preflight(self) -> None:
-        refused = await asyncio.gather(*(slot.vehicle.request_streams() for slot in self.slots))
+        refused = await asyncio.gather(*(slot.vehicle.request_streams(self.config.trim_streams) for slot in self.slots))
         for slot, messages in zip(self.slots, refused, strict=True):
             for message in messages:
                 self.recorder.event("streams", message, slot.k, "warning")

@@ -168,6 +168,8 @@ def cli_main(args: argparse.Namespace) -> int:
         raise OptionError(f"--open-after: must be seconds >= 0, got {args.open_after:g}")
     if args.ekf_startup_s is not None and not (math.isfinite(args.ekf_startup_s) and args.ekf_startup_s >= 0.0):
         raise OptionError(f"--ekf-startup-s: must be seconds >= 0, got {args.ekf_startup_s:g}")
+    if args.streams == "sitl" and args.autopilot != "px4":
+        raise OptionError(f"--streams sitl is PX4's stream set; {args.autopilot} streams only what a client asks for")
     base = {
         "loss_pct": args.loss, "latency_ms": args.latency_ms, "cut_at": args.cut_at,
         "restore_at": args.restore_at, "gps_loss_at": args.gps_loss_at, "wind": args.wind, "drain": args.drain,
@@ -182,7 +184,7 @@ def cli_main(args: argparse.Namespace) -> int:
         scenario, autopilot=args.autopilot, num_vehicles=count, base_port=base_port,
         gcs=gcs, clock=ScaledClock(args.speedup), faults=faults,
         tcp=args.tcp, open_after_s=args.open_after, ekf_startup_s=args.ekf_startup_s,
-        first_vehicle=args.first_vehicle,
+        first_vehicle=args.first_vehicle, stream_profile=args.streams,
     )
     try:
         asyncio.run(_serve(mocks, sys.stdout))

@@ -90,6 +90,43 @@ class FlightParams:
     battery_levels: tuple[BatteryLevel, ...]
 
 
+StreamProfile = Literal["default", "sitl"]
+"""Which streams a mock PX4 sends from boot: its own modest set, or PX4 SITL's full one."""
+
+SITL_API_PORT_RATES_HZ: dict[int, float] = {
+    mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: 50.0,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION: 50.0,
+    mavlink.MAVLINK_MSG_ID_ODOMETRY: 30.0,
+    mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 50.0,
+    mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE: 100.0,
+    mavlink.MAVLINK_MSG_ID_TIMESYNC: 10.0,
+    mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR: 10.0,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: 10.0,
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: 10.0,
+    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: 10.0,
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: 10.0,
+    mavlink.MAVLINK_MSG_ID_ALTITUDE: 10.0,
+    mavlink.MAVLINK_MSG_ID_VFR_HUD: 10.0,
+    mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 5.0,
+    mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 5.0,
+    mavlink.MAVLINK_MSG_ID_SYS_STATUS: 5.0,
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,
+    mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS: 1.0,
+    mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE: 1.0,
+    mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: 1.0,
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: 1.0,
+    mavlink.MAVLINK_MSG_ID_VIBRATION: 0.5,
+    mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+}
+"""What PX4 SITL streams to a client on its API port (14540 + i, a `mavlink start -m onboard`
+link: `src/modules/mavlink/mavlink_main.cpp`, configure_streams_to_default, MAVLINK_MODE_ONBOARD),
+message id → Hz. The rates the fleet does not set are the ones counted on the wire in
+`../shared/data/sitl/px4-sih-matrs-3uav.mcap` (uav0's raw frames: ~220 per second, 5× the
+mock's default set); the ones it sets (GLOBAL_POSITION_INT, ATTITUDE, ...) are the onboard
+defaults it then lowers."""
+
+
 @dataclass(frozen=True)
 class Personality:
     name: AutopilotName
@@ -132,6 +169,8 @@ class Personality:
     `chunk_seq` (`src/modules/mavlink/streams/STATUSTEXT.hpp`); this mock's ArduPilot cuts it."""
     foreign_rates_hz: dict[int, float]
     """Frames of ids pymavlink's ardupilotmega dialect does not know, message id → rate."""
+    stream_profile: StreamProfile = "default"
+    """What a PX4 streams from boot (`default_rates_hz`); ArduPilot streams only on request."""
 
     def custom_mode(self, mode: str) -> int:
         return self.modes[mode][0]
@@ -269,9 +308,13 @@ class Personality:
         )
 
     def default_rates_hz(self) -> dict[int, float]:
-        """Message id → rate a vehicle streams from boot (HEARTBEAT is always 1 Hz)."""
+        """Message id → rate a vehicle streams from boot (HEARTBEAT is always 1 Hz): the
+        mock's modest set, or with `stream_profile` 'sitl' everything PX4 SITL streams on its
+        API port (`SITL_API_PORT_RATES_HZ`; the mock sends a stream at most once per 20 ms tick)."""
         if self.streams_on_request:
             return {}
+        if self.stream_profile == "sitl":
+            return dict(SITL_API_PORT_RATES_HZ)
         return {
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: 2.0,
             mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 1.0,

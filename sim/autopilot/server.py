@@ -32,7 +32,7 @@ import numpy as np
 from sim.clock import ScaledClock
 from sim.autopilot.faults import Faults
 from sim.autopilot.frames import FrameReader, StreamFramer
-from sim.autopilot.personality import personality
+from sim.autopilot.personality import StreamProfile, personality
 from sim.autopilot.vehicle import MockVehicle
 from sim.scenario import Scenario
 
@@ -189,13 +189,17 @@ class MockFleet:
         open_after_s: float = 0.0,
         ekf_startup_s: float | None = None,
         first_vehicle: int = 0,
+        stream_profile: StreamProfile = "default",
     ) -> None:
         """`tcp`: serve ArduPilot SITL's TCP ports instead of sending UDP; `open_after_s`
         (clock seconds, TCP only): open them that late; `ekf_startup_s`: seconds from boot
         until the estimator is ready (default: the personality's); `first_vehicle`: these
         mocks are the scenario's vehicles first_vehicle, first_vehicle + 1, … (their start
         points), with system ids 1..K all the same: a fleet larger than MAVLink's 8-bit id
-        space runs as several such shards, each its own id space on its own ports."""
+        space runs as several such shards, each its own id space on its own ports;
+        `stream_profile` 'sitl': a PX4 streams from boot all that PX4 SITL sends on its API
+        port (~220 frames/s, `personality.SITL_API_PORT_RATES_HZ`) instead of the mock's
+        modest default set."""
         count = scenario.num_uavs if num_vehicles is None else num_vehicles
         if not 1 <= count <= 250:
             raise ValueError(f"num_vehicles must be 1..250 (MAVLink system ids), got {count}")
@@ -218,6 +222,10 @@ class MockFleet:
         self.personality = personality(autopilot)
         if ekf_startup_s is not None:
             self.personality = dataclasses.replace(self.personality, estimator_ready_s=ekf_startup_s)
+        if stream_profile != "default":
+            if self.personality.streams_on_request:
+                raise ValueError(f"stream_profile {stream_profile!r}: {autopilot} streams only what a client asks for")
+            self.personality = dataclasses.replace(self.personality, stream_profile=stream_profile)
         self.host = host
         self.gcs = gcs
         self.clock = clock if clock is not None else ScaledClock(1.0)

@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sim.autopilot.motion import pack_voltage_v, tilt_from_accel
+from sim.autopilot.motion import Vec3, pack_voltage_v, tilt_from_accel
 from sim.autopilot.personality import Personality
 
 if TYPE_CHECKING:
@@ -160,16 +160,17 @@ def attitude(v: MockVehicle, now: float) -> Any:
     return v.encoder.attitude_encode(time_boot_ms(v, now), roll, pitch, v.yaw_rad, 0.0, 0.0, v.yaw_rate_radps)
 
 
-def attitude_quaternion(v: MockVehicle, now: float) -> Any:
+def _quaternion(v: MockVehicle) -> list[float]:
     roll, pitch = tilt_from_accel(v.accel_ned, v.yaw_rad)
     cr, sr = math.cos(roll / 2), math.sin(roll / 2)
     cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
     cy, sy = math.cos(v.yaw_rad / 2), math.sin(v.yaw_rad / 2)
-    return v.encoder.attitude_quaternion_encode(
-        time_boot_ms(v, now),
-        cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy,
-        0.0, 0.0, v.yaw_rate_radps,
-    )
+    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy,
+            cr * cp * sy - sr * sp * cy]
+
+
+def attitude_quaternion(v: MockVehicle, now: float) -> Any:
+    return v.encoder.attitude_quaternion_encode(time_boot_ms(v, now), *_quaternion(v), 0.0, 0.0, v.yaw_rate_radps)
 
 
 def local_position_ned(v: MockVehicle, now: float) -> Any:
@@ -224,6 +225,95 @@ def autopilot_version(v: MockVehicle, now: float) -> Any:
     )
 
 
+# --- the rest of PX4 SITL's API-port stream set (`Personality.sitl_rates_hz`): what a client
+# on 14540 receives and, unless it stops them, must parse or skip. Plausible values from the
+# same state, no sensor noise.
+
+def highres_imu(v: MockVehicle, now: float) -> Any:
+    an, ae, ad = v.accel_ned
+    alt = v.estimated_geodetic(now)[2]
+    return v.encoder.highres_imu_encode(
+        time_boot_ns(v, now) // 1000, an, ae, ad - 9.80665, 0.0, 0.0, v.yaw_rate_radps, 0.21, 0.0, 0.42,
+        1013.25 * math.exp(-alt / 8434.5), 0.0, alt, 25.0, 0x1FFF,
+    )
+
+
+def odometry(v: MockVehicle, now: float) -> Any:
+    vn, ve, vd = v.velocity_ground_ned
+    nan9 = [math.nan] * 21
+    return v.encoder.odometry_encode(
+        time_boot_ns(v, now) // 1000, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
+        *v.estimated_ned(now), _quaternion(v), vn, ve, vd, 0.0, 0.0, v.yaw_rate_radps, nan9, nan9, 0,
+        mavlink.MAV_ESTIMATOR_TYPE_VIO, 100,
+    )
+
+
+def timesync(v: MockVehicle, now: float) -> Any:
+    """A TIMESYNC request (tc1 = 0), as PX4 sends one every 100 ms; `commands.on_timesync` answers the client's."""
+    return v.encoder.timesync_encode(0, time_boot_ns(v, now))
+
+
+def distance_sensor(v: MockVehicle, now: float) -> Any:
+    return v.encoder.distance_sensor_encode(
+        time_boot_ms(v, now), 10, 5000, int(min(max(v.height_m, 0.1), 50.0) * 100),
+        mavlink.MAV_DISTANCE_SENSOR_LASER, 0, mavlink.MAV_SENSOR_ROTATION_PITCH_270, 0,
+    )
+
+
+def attitude_target(v: MockVehicle, now: float) -> Any:
+    return v.encoder.attitude_target_encode(time_boot_ms(v, now), 0, _quaternion(v), 0.0, 0.0, 0.0,
+                                            0.5 if v.armed and not v.on_ground else 0.0)
+
+
+def _target_velocity(v: MockVehicle) -> Vec3:
+    sp = v.setpoint
+    return sp.velocity_ned if sp is not None and sp.velocity_ned is not None else v.velocity_ground_ned
+
+
+def position_target_local_ned(v: MockVehicle, now: float) -> Any:
+    return v.encoder.position_target_local_ned_encode(
+        time_boot_ms(v, now), mavlink.MAV_FRAME_LOCAL_NED, 0, *v.estimated_ned(now), *_target_velocity(v),
+        0.0, 0.0, 0.0, v.yaw_rad, 0.0,
+    )
+
+
+def position_target_global_int(v: MockVehicle, now: float) -> Any:
+    lat, lon, alt = v.estimated_geodetic(now)
+    return v.encoder.position_target_global_int_encode(
+        time_boot_ms(v, now), mavlink.MAV_FRAME_GLOBAL_INT, 0, int(lat * 1e7), int(lon * 1e7), alt,
+        *_target_velocity(v), 0.0, 0.0, 0.0, v.yaw_rad, 0.0,
+    )
+
+
+def servo_output_raw(v: MockVehicle, now: float) -> Any:
+    pwm = 1500 if v.armed and not v.on_ground else (1100 if v.armed else 900)
+    return v.encoder.servo_output_raw_encode(time_boot_ns(v, now) // 1000 & 0xFFFFFFFF, 0,
+                                             pwm, pwm, pwm, pwm, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+
+
+def estimator_status(v: MockVehicle, now: float) -> Any:
+    return v.encoder.estimator_status_encode(
+        time_boot_ns(v, now) // 1000, 0x3FF if v.estimator_ready(now) else 0x07, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, 0.5, 0.8,
+    )
+
+
+def vibration(v: MockVehicle, now: float) -> Any:
+    return v.encoder.vibration_encode(time_boot_ns(v, now) // 1000, 0.01, 0.01, 0.01, 0, 0, 0)
+
+
+def scaled_pressure(v: MockVehicle, now: float) -> Any:
+    alt = v.estimated_geodetic(now)[2]
+    return v.encoder.scaled_pressure_encode(time_boot_ms(v, now), 1013.25 * math.exp(-alt / 8434.5), 0.0, 2500, 0)
+
+
+def system_time(v: MockVehicle, now: float) -> Any:
+    return v.encoder.system_time_encode(0, time_boot_ms(v, now))
+
+
+def mission_current(v: MockVehicle, now: float) -> Any:
+    return v.encoder.mission_current_encode(0, 0, mavlink.MISSION_STATE_NO_MISSION, 0)
+
+
 BUILDERS: dict[int, Callable[[MockVehicle, float], Any]] = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT: heartbeat,
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: sys_status,
@@ -239,6 +329,19 @@ BUILDERS: dict[int, Callable[[MockVehicle, float], Any]] = {
     mavlink.MAVLINK_MSG_ID_VFR_HUD: vfr_hud,
     mavlink.MAVLINK_MSG_ID_EKF_STATUS_REPORT: ekf_status_report,
     mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: autopilot_version,
+    mavlink.MAVLINK_MSG_ID_HIGHRES_IMU: highres_imu,
+    mavlink.MAVLINK_MSG_ID_ODOMETRY: odometry,
+    mavlink.MAVLINK_MSG_ID_TIMESYNC: timesync,
+    mavlink.MAVLINK_MSG_ID_DISTANCE_SENSOR: distance_sensor,
+    mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET: attitude_target,
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_LOCAL_NED: position_target_local_ned,
+    mavlink.MAVLINK_MSG_ID_POSITION_TARGET_GLOBAL_INT: position_target_global_int,
+    mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW: servo_output_raw,
+    mavlink.MAVLINK_MSG_ID_ESTIMATOR_STATUS: estimator_status,
+    mavlink.MAVLINK_MSG_ID_VIBRATION: vibration,
+    mavlink.MAVLINK_MSG_ID_SCALED_PRESSURE: scaled_pressure,
+    mavlink.MAVLINK_MSG_ID_SYSTEM_TIME: system_time,
+    mavlink.MAVLINK_MSG_ID_MISSION_CURRENT: mission_current,
 }
 """Message id → builder: what the vehicle can stream or send when asked (REQUEST_MESSAGE)."""
 
@@ -297,7 +400,7 @@ class Streams:
     def set_message_interval(self, mid: int, interval_us: float, now: float) -> bool:
         """MAV_CMD_SET_MESSAGE_INTERVAL: < 0 stops, 0 restores the default, > 0 sets the
         interval in µs; False when `mid` is not a message whose rate a client may choose."""
-        if mid not in BUILDERS or mid in _FIXED_RATE:
+        if mid not in BUILDERS and mid not in FOREIGN_BUILDERS or mid in _FIXED_RATE:
             return False
         if interval_us < 0:
             self.stop(mid)

@@ -190,6 +190,8 @@ def test_replay_mqtt_without_broker_is_a_failure_not_a_success(short_log: Path) 
     (["fly", BENCHMARK, "--speedup", "inf"], ["--speedup", "finite"]),
     (["fly", BENCHMARK, "--base-port", "65534"], ["--base-port", "65536"]),
     (["fly", BENCHMARK, "--map", "7=uav9"], ["--map", "uav0..uav2"]),
+    (["fly", BENCHMARK, "--trim-streams", "--backend", "mavsdk"], ["--trim-streams", "pymavlink"]),
+    (["mock", BENCHMARK, "--autopilot", "ardupilot", "--streams", "sitl"], ["--streams sitl", "PX4"]),
     (["mock", BENCHMARK, "--vehicles", "0"], ["--vehicles"]),
     (["mock", BENCHMARK, "--speedup", "0"], ["--speedup", "> 0"]),
     (["mock", BENCHMARK, "--base-port", "65534"], ["--base-port", "65536"]),

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import socket
 import struct
+from collections import Counter
 from collections.abc import AsyncIterator, Callable
 from typing import Any
 
@@ -17,7 +19,7 @@ from fleet.mavlink.geo import FieldFrame
 from fleet.mavlink.link import MavlinkNetwork
 from fleet.mavlink.vehicle import CommandError, MavlinkVehicle, read_firmware_limits
 from sim.clock import ScaledClock
-from sim.scenario import Origin
+from sim.scenario import Origin, Scenario
 
 FRAME = FieldFrame(Origin(latitude_deg=37.86, longitude_deg=112.59, altitude_m=780.0, bearing_deg=0.0))
 
@@ -273,3 +275,40 @@ async def test_vehicle_decodes_what_it_reads_and_hears_the_rest() -> None:
         peer.send(mavlink.MAVLink_global_position_int_message(0, 378600000, 1125900000, 790000, 10000, 100, 0, 0, 0))
         await asyncio.sleep(0.2)
         assert vehicle.network.decoded == before + 1 and vehicle.state.relative_altitude_m == pytest.approx(10.0)
+
+
+async def test_trim_stops_every_stream_the_vehicle_does_not_read(benchmark: Scenario) -> None:
+    """Issue 14: against a mock PX4 sending PX4 SITL's API-port set (~380 frames/s here; ~220
+    on the wire from real SITL after the mission's own rates), `request_streams(trim=True)`
+    stops every stream the vehicle does not read, ids the dialect knows and CURRENT_MODE
+    (436), which it does not, alike; the ones it reads keep coming at the rates it set."""
+    from sim.autopilot import MockFleet
+
+    clock = ScaledClock(1.0)
+    frames: list[tuple[float, int]] = []
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    async with MavlinkNetwork([f"udpin://127.0.0.1:{port}"], clock,
+                              frame_sink=lambda s, d, f, t: frames.append((t, f[7] | f[8] << 8 | f[9] << 16))
+                              if d == "rx" else None) as net, \
+            MockFleet(benchmark, num_vehicles=1, base_port=port, clock=clock, stream_profile="sitl"):
+        assert await net.wait_for_systems({1}, 5.0) == set()
+        vehicle = MavlinkVehicle("uav0", 1, 1, PX4(), net, FRAME, clock)
+        await asyncio.sleep(0.5)
+        before = {mid for _, mid in frames}
+        assert await vehicle.request_streams(trim=True) == []
+        # The watch stops the rest in half-second rounds; wait for a clean 1.5 s window.
+        deadline = clock.now() + 20.0
+        while clock.now() < deadline:
+            mark = clock.now()
+            await asyncio.sleep(1.5)
+            window = [mid for t, mid in frames if t >= mark]
+            if set(window) <= vehicle.message_ids:
+                break
+        await vehicle.close()
+    after = Counter(window)
+    assert {mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ODOMETRY, 436} <= before
+    assert set(after) <= vehicle.message_ids, sorted(set(after) - vehicle.message_ids)
+    assert after[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT] >= 15  # 20 Hz, as requested
+    assert len(before - vehicle.message_ids) >= 15

@@ -20,6 +20,7 @@ import struct
 import subprocess
 import sys
 import time
+from collections import Counter
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -30,7 +31,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
 from fleet.cli.fly import free_base_port
 from sim.autopilot import Faults, MockFleet, ScaledClock
-from sim.autopilot.personality import px4_custom_mode
+from sim.autopilot.personality import SITL_API_PORT_RATES_HZ, StreamProfile, px4_custom_mode
 from sim.scenario import Scenario
 from tests.support.paths import REPO_ROOT
 
@@ -158,11 +159,12 @@ class GroundStation:
 
 @contextlib.contextmanager
 def flying(scenario: Scenario, autopilot: str = "px4", speedup: float = 20.0, k: int = 1,
-           faults: dict[int, Faults] | None = None) -> Iterator[tuple[MockFleet, list[GroundStation]]]:
+           faults: dict[int, Faults] | None = None,
+           stream_profile: StreamProfile = "default") -> Iterator[tuple[MockFleet, list[GroundStation]]]:
     socks = bind_consecutive(k)
     clock = ScaledClock(speedup)
     mocks = MockFleet(scenario, autopilot=autopilot, num_vehicles=k, base_port=socks[0].getsockname()[1],
-                      clock=clock, faults=faults)
+                      clock=clock, faults=faults, stream_profile=stream_profile)
     try:
         with mocks.running_in_thread():
             stations = [GroundStation(s, clock, i + 1) for i, s in enumerate(socks)]
@@ -413,6 +415,32 @@ def test_set_message_interval_changes_the_rate(benchmark: Scenario) -> None:
         gs.poll(2.0)
         assert not any(m.get_type() == "GLOBAL_POSITION_INT" for _, m in gs.log[n1:])
         assert gs.clock.now() > t0
+
+
+def test_px4_sitl_profile_streams_what_px4_sitl_sends_on_its_api_port_and_each_can_stop(benchmark: Scenario) -> None:
+    """Issue 14: with stream_profile 'sitl' a mock PX4 sends PX4 SITL's API-port set (HIGHRES_IMU and
+    ATTITUDE_QUATERNION at 50 Hz, ODOMETRY at 30, ...: `SITL_API_PORT_RATES_HZ`), several times
+    the default set; SET_MESSAGE_INTERVAL −1 stops any of them, CURRENT_MODE (unknown to the
+    dialect) included, as PX4 does."""
+    with flying(benchmark, speedup=2.0, stream_profile="sitl") as (_, [gs]):
+        start, t0 = len(gs.log), gs.clock.now()
+        gs.poll(3.0)
+        window = gs.clock.now() - t0
+        counts = Counter(m.get_msgId() for _, m in gs.log[start:])
+        for mid, hz in SITL_API_PORT_RATES_HZ.items():
+            assert counts[mid] >= 0.4 * min(hz, 50.0) * window, (mid, counts[mid])  # ≤ one per 20 ms tick
+        assert sum(counts.values()) / window > 200.0
+        highres, odometry = mavlink.MAVLINK_MSG_ID_HIGHRES_IMU, mavlink.MAVLINK_MSG_ID_ODOMETRY
+        for mid in (highres, odometry, 436):
+            assert gs.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mid, -1) == mavlink.MAV_RESULT_ACCEPTED
+        gs.poll(0.5)
+        start = len(gs.log)
+        gs.poll(2.0)
+        after = Counter(m.get_msgId() for _, m in gs.log[start:])
+        assert after[highres] == after[odometry] == after[436] == 0
+        assert after[mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION] > 0
+    with pytest.raises(ValueError, match="streams only what a client asks for"):
+        MockFleet(benchmark, autopilot="ardupilot", stream_profile="sitl")
 
 
 def test_frames_for_another_system_are_ignored_and_counted(benchmark: Scenario) -> None:
