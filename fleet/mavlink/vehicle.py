@@ -520,8 +520,11 @@ class MavlinkVehicle(Vehicle):
                            name=f"set interval of message {message_id}")
 
     async def _stop_stream(self, message_id: int) -> None:
-        await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, -1.0,
-                           name=f"stop message {message_id}")
+        """Ask once for `message_id` to stop; a refusal (an id that is no stream) is left at that."""
+        self._stopped.add(message_id)
+        with contextlib.suppress(CommandError):
+            await self.command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, message_id, -1.0,
+                               name=f"stop message {message_id}")
 
     async def request_streams(self, trim: bool = False) -> list[str]:
         """Set every stream rate of the dialect (one SET_MESSAGE_INTERVAL in flight at a time);
@@ -538,9 +541,7 @@ class MavlinkVehicle(Vehicle):
         self._trim = trim
         for message_id, rate_hz in self.autopilot.streams_hz().items():
             if trim and message_id not in self.message_ids:
-                self._stopped.add(message_id)
-                with contextlib.suppress(CommandError):
-                    await self._stop_stream(message_id)
+                await self._stop_stream(message_id)
                 continue
             try:
                 await self._request_stream(message_id, rate_hz)
@@ -558,9 +559,7 @@ class MavlinkVehicle(Vehicle):
             await self.clock.sleep(STREAM_GRACE_S / 2)
             if self._trim:
                 for message_id in sorted(self._unread_streams()):
-                    self._stopped.add(message_id)
-                    with contextlib.suppress(CommandError):
-                        await self._stop_stream(message_id)
+                    await self._stop_stream(message_id)
             now = self.clock.now()
             for message_id, (rate_hz, sent) in list(self._streams.items()):
                 if now - self._heard_s[message_id] <= max(3.0 / rate_hz, STREAM_GRACE_S):

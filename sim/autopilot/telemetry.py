@@ -225,25 +225,31 @@ def autopilot_version(v: MockVehicle, now: float) -> Any:
     )
 
 
-# --- the rest of PX4 SITL's API-port stream set (`Personality.sitl_rates_hz`): what a client
+# --- the rest of PX4 SITL's API-port stream set (`personality.SITL_API_PORT_RATES_HZ`): what a client
 # on 14540 receives and, unless it stops them, must parse or skip. Plausible values from the
 # same state, no sensor noise.
+
+def _static_pressure_hpa(altitude_m: float) -> float:
+    """Isothermal barometric formula, 8434.5 m scale height: what a barometer at that AMSL altitude reads."""
+    return 1013.25 * math.exp(-altitude_m / 8434.5)
+
 
 def highres_imu(v: MockVehicle, now: float) -> Any:
     an, ae, ad = v.accel_ned
     alt = v.estimated_geodetic(now)[2]
     return v.encoder.highres_imu_encode(
         time_boot_ns(v, now) // 1000, an, ae, ad - 9.80665, 0.0, 0.0, v.yaw_rate_radps, 0.21, 0.0, 0.42,
-        1013.25 * math.exp(-alt / 8434.5), 0.0, alt, 25.0, 0x1FFF,
+        _static_pressure_hpa(alt), 0.0, alt, 25.0, 0x1FFF,
     )
 
 
 def odometry(v: MockVehicle, now: float) -> Any:
     vn, ve, vd = v.velocity_ground_ned
-    nan9 = [math.nan] * 21
+    unknown_covariance = [math.nan] * 21  # the message's "unknown" (its first element NaN)
     return v.encoder.odometry_encode(
         time_boot_ns(v, now) // 1000, mavlink.MAV_FRAME_LOCAL_NED, mavlink.MAV_FRAME_BODY_FRD,
-        *v.estimated_ned(now), _quaternion(v), vn, ve, vd, 0.0, 0.0, v.yaw_rate_radps, nan9, nan9, 0,
+        *v.estimated_ned(now), _quaternion(v), vn, ve, vd, 0.0, 0.0, v.yaw_rate_radps,
+        unknown_covariance, unknown_covariance, 0,
         mavlink.MAV_ESTIMATOR_TYPE_VIO, 100,
     )
 
@@ -303,7 +309,7 @@ def vibration(v: MockVehicle, now: float) -> Any:
 
 def scaled_pressure(v: MockVehicle, now: float) -> Any:
     alt = v.estimated_geodetic(now)[2]
-    return v.encoder.scaled_pressure_encode(time_boot_ms(v, now), 1013.25 * math.exp(-alt / 8434.5), 0.0, 2500, 0)
+    return v.encoder.scaled_pressure_encode(time_boot_ms(v, now), _static_pressure_hpa(alt), 0.0, 2500, 0)
 
 
 def system_time(v: MockVehicle, now: float) -> Any:
@@ -371,9 +377,9 @@ class Streams:
     """Which messages stream at what interval (clock seconds) and when each is next due."""
 
     def __init__(self, personality: Personality, now: float) -> None:
-        self._default_rates_hz = personality.default_rates_hz()
-        rates = {**self._default_rates_hz, **personality.foreign_rates_hz}
-        self._intervals_s: dict[int, float] = {mid: 1.0 / hz for mid, hz in rates.items()}
+        # The foreign ids are streams too: interval 0 restores their rate like any other's.
+        self._default_rates_hz = {**personality.default_rates_hz(), **personality.foreign_rates_hz}
+        self._intervals_s: dict[int, float] = {mid: 1.0 / hz for mid, hz in self._default_rates_hz.items()}
         self._intervals_s[mavlink.MAVLINK_MSG_ID_HEARTBEAT] = 1.0
         self._due_s: dict[int, float] = {mid: now for mid in self._intervals_s}
 
