@@ -43,6 +43,7 @@ import asyncio
 import contextlib
 import cProfile
 import dataclasses
+import gc
 import json
 import math
 import os
@@ -234,7 +235,8 @@ def process_cpu_s(pid: int) -> float:
 STAGES = ("socket reads", "frame parsing", "telemetry state", "observation", "policy", "shield",
           "setpoint send", "scoring", "records", "log", "MQTT", "mission loop", "asyncio/other")
 _BY_FUNCTION = {
-    "_read_datagrams": "socket reads", "_read_serial": "socket reads", "_keep_tcp": "socket reads",
+    "_read_datagram": "socket reads", "_drain": "socket reads", "_read_serial": "socket reads",
+    "_keep_tcp": "socket reads",
     "_receive": "frame parsing", "_scan": "frame parsing", "_accept": "frame parsing",
     "decode_frame": "frame parsing", "frame_crc_ok": "frame parsing", "_next_magic": "frame parsing",
     "_frame_size": "frame parsing", "count_rx": "frame parsing", "_route": "frame parsing",
@@ -317,6 +319,13 @@ def profile_table(times: dict[str, float], cpu_s: float, vehicle_ticks: int) -> 
     return rows
 
 
+def top_functions(stats: dict[Any, Any], cpu_s: float, count: int = 25) -> list[dict[str, Any]]:
+    """The functions with the most own time: where inside a stage the CPU goes."""
+    rows = sorted(stats.items(), key=lambda item: -item[1][2])[:count]
+    return [{"function": f"{Path(filename).name}:{line} {name}", "calls": calls, "own_us_per_call": 1e6 * own / max(calls, 1),
+             "pct": 100.0 * own / cpu_s} for (filename, line, name), (_, calls, own, _, _) in rows]
+
+
 # --- one measurement ---------------------------------------------------------------------
 
 async def measure(count: int, steps: int, policy_spec: str, backend: str = "mavlink", log: bool = True,
@@ -337,6 +346,35 @@ async def measure(count: int, steps: int, policy_spec: str, backend: str = "mavl
     row.update(vehicles=count, policy=getattr(policy, "name", policy_spec), backend=backend,
                pinned=None if pin is None else pin.describe(), mock_streams=mock_streams, trim_streams=trim)
     return row
+
+
+class GcPauses:
+    """The garbage collector's passes while started (`gc.callbacks`): per generation, how many
+    and the longest, in ms. A full collection holds the event loop, every group's tick with it."""
+
+    def __init__(self) -> None:
+        self.count = [0, 0, 0]
+        self.longest_s = [0.0, 0.0, 0.0]
+        self._began = 0.0
+
+    def _callback(self, phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            self._began = time.perf_counter()
+            return
+        generation = info["generation"]
+        self.count[generation] += 1
+        self.longest_s[generation] = max(self.longest_s[generation], time.perf_counter() - self._began)
+
+    def start(self) -> None:
+        if self._callback not in gc.callbacks:
+            gc.callbacks.append(self._callback)
+
+    def stop(self) -> None:
+        if self._callback in gc.callbacks:
+            gc.callbacks.remove(self._callback)
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        return {f"gen{g}": {"count": self.count[g], "longest_ms": round(1000.0 * self.longest_s[g], 2)} for g in range(3)}
 
 
 @contextlib.contextmanager
@@ -366,6 +404,7 @@ async def fly(scenario: Scenario, policy: Any, shards: list[Shard], backend: str
     def frames_received() -> int:
         return sum(int(fleet.link_stats(k + 1)["rx_messages"]) for k in range(scenario.num_uavs))
     profiler = cProfile.Profile(time.process_time) if profile else None
+    pauses = GcPauses()
     started = time.perf_counter()
 
     def echo(event: Any) -> None:
@@ -375,10 +414,12 @@ async def fly(scenario: Scenario, policy: Any, shards: list[Shard], backend: str
         if event.kind == "mission":
             received["start"] = frames_received()
             marks["start"] = (time.perf_counter(), time.process_time())
+            pauses.start()
             if profiler is not None:
                 profiler.enable()
         elif event.kind in ("complete", "timeout", "energy", "stopped") and "end" not in marks:
             marks["end"] = (time.perf_counter(), time.process_time())
+            pauses.stop()
             received["end"] = frames_received()
             if profiler is not None:
                 profiler.disable()
@@ -403,6 +444,13 @@ async def fly(scenario: Scenario, policy: Any, shards: list[Shard], backend: str
     except DiscoveryError as exc:
         # MAVSDK at a few hundred systems, or mocks that never came up: say so in the row.
         return {"error": str(exc)[:600], "_wall_since_start": time.perf_counter() - started}
+    finally:
+        pauses.stop()
+    if not result.ticks:
+        # A loop that never ticked (e.g. the profiler's overhead at 100 vehicles stalled it
+        # before the first slot) has no figures: dividing by zero ticks would print nonsense.
+        return {"error": f"no vehicle tick in the policy loop (result: {result.summary.result}); "
+                         "run with --verbose to see why", "_wall_since_start": time.perf_counter() - started}
     wall = marks["end"][0] - marks["start"][0]
     cpu = marks["end"][1] - marks["start"][1]
     ticks = max(len(result.ticks), 1)
@@ -417,10 +465,14 @@ async def fly(scenario: Scenario, policy: Any, shards: list[Shard], backend: str
         # no fresh position: 'frozen'): cheap ticks, so a loaded run shows low CPU per tick.
         "fallback_ticks": {kind: sum(1 for t in result.ticks if t.shield == kind) for kind in ("stale", "stalled", "frozen")},
         "log_bytes": log_path.stat().st_size if log_path is not None else None,
+        # Python's garbage collections during the policy loop, per generation: count, longest ms.
+        "gc_collections": pauses.summary(),
         "_wall_since_start": time.perf_counter() - started,
     }
     if profiler is not None:
-        row["profile"] = profile_table(stage_times(pstats.Stats(profiler).stats), cpu, ticks)  # type: ignore[attr-defined]
+        stats = pstats.Stats(profiler).stats  # type: ignore[attr-defined]
+        row["profile"] = profile_table(stage_times(stats), cpu, ticks)
+        row["profile_functions"] = top_functions(stats, cpu)
     return row
 
 
@@ -473,6 +525,9 @@ def print_table(rows: list[dict[str, Any]], steps: int) -> None:
         lt = r["lateness_ms"]
         fallbacks = sum(r["fallback_ticks"].values())
         verdicts = [f"{100.0 * fallbacks / max(r['ticks'], 1):.0f} % fallback ticks"] if fallbacks else []
+        full = r["gc_collections"]["gen2"]
+        if full["count"]:
+            verdicts.append(f"{full['count']} full GC, longest {full['longest_ms']:.0f} ms")
         if r["target_p99_ms"] is not None:
             verdicts.append(f"p99 ≤ {r['target_p99_ms']:g} ms {'met' if r['p99_met'] else 'missed'}")
         if r["target_cpu_ms_per_tick"] is not None:
@@ -488,6 +543,9 @@ def print_table(rows: list[dict[str, Any]], steps: int) -> None:
             print(f"\nCPU per stage at {r['vehicles']} vehicles (cProfile on process time, its overhead included)")
             for p in r["profile"]:
                 print(f"  {p['stage']:<16} {p['ms_per_vehicle_tick']:8.3f} ms/vehicle-tick {p['pct']:6.1f} %")
+            print("functions with the most own time")
+            for f in r["profile_functions"]:
+                print(f"  {f['pct']:5.1f} %  {f['calls']:>9} calls  {f['own_us_per_call']:7.2f} µs  {f['function']}")
 
 
 def main() -> None:

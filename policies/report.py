@@ -11,8 +11,9 @@ explains them and stays typed):
   (`results/planner.csv`) and the paper's own numbers (`PAPER_TABLE4`, typed once). A cell of
   several seeds gives the best seed, then mean ± sd over the seeds that completed; '–' means
   not completed (the best collection beside it), 'n/t' no run, '*' a run still under way.
-- `ablation`: `results/ablation-10mb/runs.md` of `agrifleet sweep sweeps/ablation-10mb.toml
-  --results results/ablation-10mb` (made again from its runs.csv, `policies.sweep.markdown_table`).
+- `ablation`: the ablation's two halves, `agrifleet sweep sweeps/ablation-10mb.toml --results
+  results/ablation-10mb` and the same for `ablation-30mb`, as one table (made again from their
+  runs.csv, `policies.sweep.markdown_table`) and their learning curves.
 - `shipped`: for every scenario in scenarios/, what `agrifleet eval SCENARIO --policy default
   --json` gives (or that it refuses) beside `agrifleet plan SCENARIO --json`, with the
   checkpoint it flew and how that was trained (from its JSON sidecar in policies/pretrained/).
@@ -53,8 +54,9 @@ from policies.sweep import RunFolder, _spread, markdown_table, read_summary, var
 from sim.scenario import Scenario, load_scenario
 
 BLOCKS = ("table4", "ablation", "shipped")
-ABLATION = "ablation-10mb"
-"""The results folder of sweeps/ablation-10mb.toml (the name its comment gives `--results`)."""
+ABLATION = ("ablation-10mb", "ablation-30mb")
+"""The results folders of the ablation's halves, sweeps/ablation-10mb.toml and
+sweeps/ablation-30mb.toml (each the name its config's comment gives `--results`)."""
 
 LOADS = {"benchmark-10mb": "10 MB", "benchmark-20mb": "20 MB", "benchmark-30mb": "30 MB",
          "benchmark-40mb": "40 MB", "benchmark-50mb": "50 MB", "medium": "medium", "large": "large"}
@@ -303,16 +305,23 @@ def _planner_rows(planner: list[dict[str, str]] | None, columns: list[str]) -> l
             _line(["ours: lower bound", *(cell(c, "lower_bound_steps") for c in columns), "`results/planner.csv`"])]
 
 
-def ablation(rows: list[dict[str, Any]] | None, results: Path) -> str:
-    """The ablation sweep's runs.md, or how to make it."""
-    where = f"{results.name}/{ABLATION}"
-    if rows is None:
-        return (f"{NOT_TRAINED}: no `{where}/runs.csv` yet; `agrifleet sweep sweeps/{ABLATION}.toml "
-                f"--results {where}` makes it.\n")
-    text = markdown_table(rows)
-    if (results / ABLATION / "learning_curves.png").is_file():
-        text += f"\n![learning curves of the ablation]({where}/learning_curves.png)\n"
-    return text
+def ablation(results: Path) -> str:
+    """The ablation's halves as one runs.md table with their learning curves; for a half not
+    run yet, how to make it."""
+    rows: list[dict[str, Any]] = []
+    missing, figures = [], []
+    for half in ABLATION:
+        where = f"{results.name}/{half}"
+        found = read_runs(results / half / "runs.csv")
+        if found is None:
+            missing.append(f"{NOT_TRAINED}: no `{where}/runs.csv` yet; `agrifleet sweep sweeps/{half}.toml "
+                           f"--results {where}` makes it.\n")
+            continue
+        rows += found
+        if (results / half / "learning_curves.png").is_file():
+            figures.append(f"![learning curves of the ablation, {half}]({where}/learning_curves.png)\n")
+    text = markdown_table(rows) if rows else ""
+    return "\n".join(part for part in [text, *missing, *figures] if part)
 
 
 def _versus(row: dict[str, str], planner: dict[str, str] | None) -> str:
@@ -377,7 +386,7 @@ def blocks(results: Path) -> dict[str, str]:
             if (rows := read_runs(path)) is not None}
     return {
         "table4": table4(runs, shipped, planner),
-        "ablation": ablation(read_runs(results / ABLATION / "runs.csv"), results),
+        "ablation": ablation(results),
         "shipped": shipped_table(shipped, planner),
     }
 

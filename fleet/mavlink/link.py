@@ -18,9 +18,12 @@ at PX4's default rates costs the decode of what the mission uses, not of everyth
 Messages without arrays or strings are decoded by a shorter path than pymavlink's generic
 `decode` that gives the same message object (`decode_frame`), and the ids a subscriber takes
 as field tuples (`subscribe(..., on_fields=...)`) by the same path without the object
-(`decode_fields`). UDP sockets are read with `loop.add_reader` and `recvfrom_into` until the
-socket is empty, one callback per readiness rather than per datagram, and a datagram that is
-one whole frame is accepted without the frame scan. `send_payload` sends a message packed
+(`decode_fields`). The UDP sockets of a network are read together (`DatagramPoller`): one
+epoll of theirs is watched by the event loop; each wake-up reads one datagram from every
+socket that has one, again until none has, then lets the next ones gather for
+RECEIVE_WINDOW_S before it watches again, so a busy fleet costs one loop turn per window
+instead of one per datagram. A datagram that is one whole frame is accepted without the
+frame scan. `send_payload` sends a message packed
 into its payload by the caller (the setpoints), as `send` would frame it. A TCP link connects in the background, retrying until the vehicle
 accepts, and reconnects after a drop; each outage is one logged line.
 """
@@ -30,6 +33,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import select
 import socket
 import struct
 from collections.abc import Callable, Container, Iterable, Mapping
@@ -53,8 +57,15 @@ UDP_RECEIVE_BUFFER_BYTES = 4 * 1024 * 1024
 UDP_DATAGRAM_BYTES = 65536
 """Receive buffer per read: a datagram may carry several frames (a router's), never more."""
 UDP_READS_PER_WAKE = 64
-"""Datagrams read from one socket per readiness callback at most, so that one flooded socket
-cannot starve the policy loops; the rest wait for the next turn of the event loop."""
+"""Datagrams read from one socket per wake-up at most, so that one flooded socket cannot
+starve the policy loops; the rest wait for the next window."""
+RECEIVE_WINDOW_S = 0.005
+"""Mission seconds the UDP sockets gather datagrams after a wake-up before the loop watches
+them again. At 100 vehicles (~4,500 datagrams/s) the loop woke about 1,350 times a second,
+most wake-ups for one datagram and each followed by a failed read; a window makes that at
+most 200, each reading whatever came meanwhile. The cost is up to 5 ms more age on a
+datagram that arrives during a window (0.05 m at 10 m/s, inside the shield's link-latency
+margin); one arriving after a quiet window is read at once."""
 TCP_RETRY_S = 0.5
 """Wall seconds between attempts to reach a TCP vehicle that is not (or no longer) accepting."""
 TCP_STABLE_S = 5.0
@@ -301,6 +312,86 @@ def is_flat(msgid: int) -> bool:
     return _PLANS.get(msgid) is not None
 
 
+class DatagramPoller:
+    """Several UDP sockets behind one epoll, read together on the event loop.
+
+    `add(fd, read_one)` registers a socket and the call that reads one datagram from it. The
+    loop watches the epoll; a wake-up calls `read_one` for every socket with a datagram
+    waiting, and again (at most UDP_READS_PER_WAKE times) until none has one: no read that
+    finds the socket empty, since epoll says which have data. Then the poller stops watching
+    for `window_s` mission seconds, so that the datagrams of a busy fleet are read in one
+    turn of the loop per window rather than one turn each. Asyncio only: created and used on
+    the running loop.
+    """
+
+    def __init__(self, clock: ScaledClock, window_s: float = RECEIVE_WINDOW_S) -> None:
+        self.clock = clock
+        self.window_s = window_s
+        self._epoll = select.epoll()
+        self._readers: dict[int, Callable[[], None]] = {}
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._watching = False
+        self._resume: asyncio.TimerHandle | None = None
+        self.wakeups = 0
+        """Wake-ups so far (each one pass or more over the sockets with data)."""
+
+    def add(self, fd: int, read_one: Callable[[], None]) -> None:
+        if self._loop is None:
+            self._loop = asyncio.get_running_loop()
+        self._readers[fd] = read_one
+        self._epoll.register(fd, select.EPOLLIN)
+        if not self._watching and self._resume is None:
+            self._watch()
+
+    @property
+    def fds(self) -> frozenset[int]:
+        """The sockets read now."""
+        return frozenset(self._readers)
+
+    def remove(self, fd: int) -> None:
+        """Stop reading `fd` (before it is closed: the number may be reused)."""
+        if self._readers.pop(fd, None) is not None:
+            with contextlib.suppress(OSError, ValueError):
+                self._epoll.unregister(fd)
+
+    def close(self) -> None:
+        if self._resume is not None:
+            self._resume.cancel()
+            self._resume = None
+        if self._watching and self._loop is not None:
+            with contextlib.suppress(Exception):
+                self._loop.remove_reader(self._epoll.fileno())
+        self._watching = False
+        self._readers.clear()
+        self._epoll.close()
+
+    def _watch(self) -> None:
+        self._resume = None
+        if self._epoll.closed or self._loop is None:
+            return
+        self._loop.add_reader(self._epoll.fileno(), self._drain)
+        self._watching = True
+
+    def _drain(self) -> None:
+        assert self._loop is not None
+        self.wakeups += 1
+        poll, readers = self._epoll.poll, self._readers
+        try:
+            for _ in range(UDP_READS_PER_WAKE):
+                ready = poll(0)
+                if not ready:
+                    break
+                for fd, _ in ready:
+                    read_one = readers.get(fd)
+                    if read_one is not None:
+                        read_one()
+        finally:
+            # Whatever a reader raised, reading must go on: watch again after the window.
+            self._loop.remove_reader(self._epoll.fileno())
+            self._watching = False
+            self._resume = self._loop.call_later(self.clock.real_seconds(self.window_s), self._watch)
+
+
 class MavlinkLink:
     """One MAVLink connection; an async context manager that owns its socket or device.
 
@@ -318,6 +409,7 @@ class MavlinkLink:
         frame_sink: FrameSink | None = None,
         decode: DecodeSet | None = None,
         on_skipped: SkippedHandler | None = None,
+        poller: DatagramPoller | None = None,
     ) -> None:
         self.address = parse_link_url(url)
         self.clock = clock
@@ -338,6 +430,10 @@ class MavlinkLink:
         """UDP datagrams the kernel would not take (send buffer full): UDP's own loss."""
         self._sock: socket.socket | None = None
         self._rx_buffer = bytearray(UDP_DATAGRAM_BYTES)
+        self._rx_view = memoryview(self._rx_buffer)
+        self._poller = poller
+        """Reads the UDP socket with the network's others; a link on its own has its own."""
+        self._own_poller = False
         self._writer: asyncio.StreamWriter | None = None
         self._reader_task: asyncio.Task[None] | None = None
         self._serial: Any = None
@@ -383,33 +479,31 @@ class MavlinkLink:
                 self._open_serial(loop)
             if self._sock is not None:
                 self._sock.setblocking(False)
-                loop.add_reader(self._sock.fileno(), self._read_datagrams)
+                if self._poller is None:
+                    self._poller, self._own_poller = DatagramPoller(self.clock), True
+                self._poller.add(self._sock.fileno(), self._read_datagram)
         except OSError as exc:
             if self._sock is not None:
                 self._sock.close()
             raise LinkError(f"cannot open MAVLink connection {a.url}: {exc.strerror or exc}") from None
         return self
 
-    def _read_datagrams(self) -> None:
-        """Every datagram waiting on the socket (up to UDP_READS_PER_WAKE), into one reused
-        buffer: one readiness callback for a burst, no 256 KiB buffer per datagram."""
-        sock, buffer, receive, accept, now = self._sock, self._rx_buffer, self._receive, self._accept, self.clock.now
-        assert sock is not None
-        view = memoryview(buffer)
-        for _ in range(UDP_READS_PER_WAKE):
-            try:
-                size, peer = sock.recvfrom_into(buffer)
-            except (BlockingIOError, InterruptedError):
-                return
-            except OSError:
-                # ICMP port-unreachable from a peer that went away (udpout): the silence
-                # watchdog handles it.
-                return
-            data = bytes(view[:size])
-            # One whole frame per datagram is how autopilots send: accepted without the scan.
-            # Anything else, or a frame refused, goes the general way (which finds the same).
-            if not (size > 11 and size == _whole_frame_size(data) and accept(data, peer, now())):
-                receive(data, peer)
+    def _read_datagram(self) -> None:
+        """One datagram from the socket (the poller calls this when it has one), into one
+        reused buffer, no 64 KiB buffer per datagram."""
+        try:
+            size, peer = self._sock.recvfrom_into(self._rx_buffer)  # type: ignore[union-attr]
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            # ICMP port-unreachable from a peer that went away (udpout): the silence
+            # watchdog handles it.
+            return
+        data = bytes(self._rx_view[:size])
+        # One whole frame per datagram is how autopilots send: accepted without the scan.
+        # Anything else, or a frame refused, goes the general way (which finds the same).
+        if not (size > 11 and size == _whole_frame_size(data) and self._accept(data, peer, self.clock.now())):
+            self._receive(data, peer)
 
     def _open_serial(self, loop: asyncio.AbstractEventLoop) -> None:
         import serial  # pyserial, a pymavlink dependency; imported only for serial links
@@ -466,8 +560,10 @@ class MavlinkLink:
     async def __aexit__(self, *exc: object) -> None:
         self.closed = True
         if self._sock is not None:
-            with contextlib.suppress(Exception):
-                asyncio.get_running_loop().remove_reader(self._sock.fileno())
+            if self._poller is not None:
+                self._poller.remove(self._sock.fileno())
+                if self._own_poller:
+                    self._poller.close()
             self._sock.close()
         if self._reader_task is not None:
             self._reader_task.cancel()
@@ -686,7 +782,9 @@ class MavlinkNetwork:
         self.clock = clock
         self.decode = DecodeSet(default=DISCOVERY_IDS)
         """Shared by the links: what each system's subscriber reads, HEARTBEAT for the rest."""
-        self.links = [MavlinkLink(url, clock, self._route, frame_sink, self.decode, self._route_skipped)
+        self.poller = DatagramPoller(clock)
+        """Reads every UDP link's socket (one wake-up per window for the whole fleet)."""
+        self.links = [MavlinkLink(url, clock, self._route, frame_sink, self.decode, self._route_skipped, self.poller)
                       for url in urls]
         self._link_of_system: dict[int, MavlinkLink] = {}
         self._handlers: dict[int, MessageHandler] = {}
@@ -713,7 +811,10 @@ class MavlinkNetwork:
             self._heartbeat_task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await self._heartbeat_task
-        await self._stack.aclose()
+        try:
+            await self._stack.aclose()
+        finally:
+            self.poller.close()
 
     async def _send_heartbeats(self) -> None:
         next_beat = self.clock.now()

@@ -48,6 +48,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import gc
 import itertools
 import math
 from collections.abc import Callable, Coroutine
@@ -515,6 +516,7 @@ class Mission:
 
     async def _fly(self) -> None:
         step_s = self.scenario.step_s
+        _freeze_garbage_collector()
         t0 = self.clock.now() + step_s
         self.recorder.event("mission", f"policy loop started ({self.policy.name}), δt = {step_s:g} s")
         tasks = [asyncio.create_task(self._group_loop(group, t0), name=f"loop {group[0].vehicle.name}…{group[-1].vehicle.name}")
@@ -524,6 +526,7 @@ class Mission:
             await self._stop.wait()
         finally:
             await _cancel(*tasks, monitor)
+            gc.unfreeze()
 
     def _groups(self) -> list[list[_Slot]]:
         """The slots (in order of k) cut into min(K, MAX_PHASE_GROUPS) runs of consecutive k,
@@ -851,6 +854,17 @@ async def _read_all_limits(vehicles: list[Vehicle]) -> list[tuple[dict[str, floa
     """Every vehicle's firmware limits, all vehicles at once (a name a firmware lacks costs
     its read timeout, once per vehicle, not once per fleet)."""
     return list(await asyncio.gather(*(read_firmware_limits(v) for v in vehicles)))
+
+
+def _freeze_garbage_collector() -> None:
+    """Collect once, then leave every object made so far out of later collections
+    (`gc.freeze`, undone by `gc.unfreeze` when the loop ends). The policy loop is the
+    real-time part: a full collection walks every tracked object, the hundreds of thousands
+    torch and numpy made at import among them, and held the event loop for ~150 ms at 100
+    vehicles, a tick of every group late. Frozen objects are the process's long-lived ones;
+    those made during the loop (its records) are collected as before."""
+    gc.collect()
+    gc.freeze()
 
 
 async def _cancel(*tasks: asyncio.Task[Any] | None) -> None:

@@ -4,11 +4,12 @@ fleet over them, the attribution of profiled CPU to stages, and `--pin`'s placem
 from __future__ import annotations
 
 import asyncio
+import gc
 
 import numpy as np
 import pytest
 
-from benchmarks.fleet_loop import JoinedFleet, judge, plan_shards, scenario_with, shard_sink, stage_times
+from benchmarks.fleet_loop import GcPauses, JoinedFleet, judge, plan_shards, scenario_with, shard_sink, stage_times
 from fleet.cli.fly import free_base_port
 from fleet.mavlink.geo import FieldFrame
 from fleet.mavlink.link import udpin_urls
@@ -56,7 +57,7 @@ def test_library_time_goes_to_the_stage_that_called_it() -> None:
     """pymavlink's decode under our frame parser is frame parsing; a builtin under the socket
     reader is socket reads; a function nobody staged, with no caller, is asyncio/other."""
     link = ("/x/fleet/mavlink/link.py", 1, "decode_frame")
-    reader = ("/x/fleet/mavlink/link.py", 2, "_read_datagrams")
+    reader = ("/x/fleet/mavlink/link.py", 2, "_read_datagram")
     decode = ("/venv/pymavlink/dialects/v20/ardupilotmega.py", 3, "decode")
     recv = ("~", 0, "<method 'recvfrom_into' of '_socket.socket' objects>")
     orphan = ("/venv/something.py", 4, "f")
@@ -112,3 +113,15 @@ def test_a_large_fleet_gets_the_benchmarks_data_per_uav(benchmark: Scenario) -> 
     assert big.num_uavs == 300 and big.max_steps == 150
     assert np.allclose(big.sensor_volume_bits, benchmark.sensor_volume_bits * 100.0)
     assert np.allclose(scenario_with(benchmark, 3, 150).sensor_volume_bits, benchmark.sensor_volume_bits)
+
+
+def test_gc_pauses_counts_the_collections_while_started_and_only_then() -> None:
+    pauses = GcPauses()
+    gc.collect()  # not started: not counted
+    pauses.start()
+    gc.collect()
+    pauses.stop()
+    gc.collect()
+    summary = pauses.summary()
+    assert summary["gen2"]["count"] == 1 and summary["gen2"]["longest_ms"] > 0.0
+    assert pauses._callback not in gc.callbacks

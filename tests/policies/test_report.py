@@ -90,13 +90,27 @@ def test_table4_cells_give_best_mean_sd_dash_and_not_trained(synthetic: Path) ->
 
 
 def test_ablation_is_the_sweeps_runs_md_and_says_how_to_make_it_when_absent(synthetic: Path, tmp_path: Path) -> None:
-    rows = table_lines(blocks(synthetic)["ablation"])
+    text = blocks(synthetic)["ablation"]
+    rows = table_lines(text)
     assert rows["masac cpu"] == "| masac cpu | benchmark-10mb | 3/3 | 3/3 | 368 ± 0 | 300 ± 0 | 283 ± 54 |"
     assert rows["fatcritic cpu"] == "| fatcritic cpu | benchmark-10mb | 3/3 | 2/3 | 368 ± 0 | 300 ± 0 | 245 ± 6 |"
+    # The heavier load's half is not in the synthetic results: the block says how to make it.
+    assert ("n/t: no `results/ablation-30mb/runs.csv` yet; `agrifleet sweep sweeps/ablation-30mb.toml "
+            "--results results/ablation-30mb` makes it.") in text
     empty = tmp_path / "empty" / "results"
     empty.mkdir(parents=True)
     assert blocks(empty)["ablation"].startswith("n/t: no `results/ablation-10mb/runs.csv` yet; "
                                                 "`agrifleet sweep sweeps/ablation-10mb.toml --results results/ablation-10mb`")
+
+
+def test_ablation_joins_both_halves_into_one_table(synthetic: Path) -> None:
+    heavier = [row | {"scenario": "benchmark-30mb", "run_id": row["run_id"].replace("10mb", "30mb")}
+               for row in read_runs(synthetic / "ablation-10mb" / "runs.csv") or []]
+    write_csv(synthetic / "ablation-30mb" / "runs.csv", RUNS_FIELDS, heavier)
+    text = blocks(synthetic)["ablation"]
+    assert "n/t" not in text
+    scenarios = [line.split(" | ")[1] for line in text.splitlines() if line.startswith("| masac cpu ")]
+    assert scenarios == ["benchmark-10mb", "benchmark-30mb"]
 
 
 def test_shipped_table_sets_the_policy_beside_the_planner_and_says_where_default_refuses(synthetic: Path) -> None:

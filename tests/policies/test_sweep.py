@@ -167,8 +167,14 @@ def test_a_run_folder_made_with_another_config_is_refused(tmp_path: Path, benchm
 
 
 def test_the_shipped_ablation_is_three_algorithms_with_and_without_demonstrations() -> None:
-    runs = load_sweep(ROOT / "sweeps" / "ablation-10mb.toml").runs
-    assert len(runs) == 3 * 2 * 2 * 3
-    assert {r.variant for r in runs} == {f"{a} cpu demo_episodes={d}" for a in ("matrs", "masac", "fatcritic") for d in (0, 16)}
-    assert {r.scenario.name for r in runs} == {"benchmark-10mb", "benchmark-30mb"}
-    assert {r.config.seed for r in runs} == {0, 1, 2} and {r.config.threads for r in runs} == {1}
+    halves = {name: load_sweep(ROOT / "sweeps" / f"ablation-{name}.toml") for name in ("10mb", "30mb")}
+    for name, sweep in halves.items():
+        runs = sweep.runs
+        assert len(runs) == 3 * 2 * 3
+        assert {r.variant for r in runs} == {f"{a} cpu demo_episodes={d}" for a in ("matrs", "masac", "fatcritic") for d in (0, 16)}
+        assert {r.scenario.name for r in runs} == {f"benchmark-{name}"}
+        assert {r.config.seed for r in runs} == {0, 1, 2} and {r.config.threads for r in runs} == {1}
+    # Same grid but the load: the halves compare.
+    assert [r.config for r in halves["10mb"].runs] == [r.config for r in halves["30mb"].runs]
+    # The heavier half keeps its run folders under results/, where their summaries are committed.
+    assert halves["30mb"].out == Path("results/ablation-30mb")

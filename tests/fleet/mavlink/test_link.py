@@ -12,7 +12,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from pymavlink.generator.mavcrc import x25crc
 
-from fleet.mavlink.link import LinkUrlError, MavlinkNetwork, parse_link_url
+from fleet.mavlink.link import DatagramPoller, LinkUrlError, MavlinkNetwork, parse_link_url
 from sim.clock import ScaledClock
 
 
@@ -384,3 +384,68 @@ async def test_a_packed_payload_goes_out_as_the_frame_pymavlinks_pack_makes(valu
     assert got == expected
     assert [f for s, d, f in frames if d == "tx"][-2:] == expected
     assert stats["tx_messages"] >= 3 and stats["tx_bytes"] >= sum(len(f) for f in expected)
+
+
+async def test_datagrams_of_many_links_all_arrive_in_fewer_wake_ups_than_datagrams() -> None:
+    """The network's poller reads every UDP link; a burst across sockets, all queued before the
+    loop runs, is read in a wake-up or two (not one per datagram), none lost, each routed to
+    its own system."""
+    clock = ScaledClock(1.0)
+    urls = ["udpin://127.0.0.1:0"] * 6
+    async with MavlinkNetwork(urls, clock) as net:
+        peers = [RawPeer(10 + i, link.local_port) for i, link in enumerate(net.links)]
+        for p in peers:
+            p.heartbeat()
+        assert await net.wait_for_systems({p.mav.srcSystem for p in peers}, timeout_s=2.0) == set()
+        got: dict[int, int] = {p.mav.srcSystem: 0 for p in peers}
+        for sid in got:
+            net.subscribe(sid, lambda m, t, sid=sid: got.__setitem__(sid, got[sid] + 1))
+        wakeups_before = net.poller.wakeups
+        for _ in range(50):
+            for p in peers:
+                p.send(mavlink.MAVLink_system_time_message(0, 0))
+        await asyncio.sleep(0.3)
+        assert got == {p.mav.srcSystem: 50 for p in peers}
+        assert net.poller.wakeups - wakeups_before <= 10
+
+
+async def test_a_reader_that_raises_does_not_stop_the_poller() -> None:
+    clock = ScaledClock(1.0)
+    poller = DatagramPoller(clock, window_s=0.001)
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    a.setblocking(False)
+    read: list[bytes] = []
+
+    def read_one() -> None:
+        data = a.recv(64)
+        read.append(data)
+        if data == b"bad":
+            raise ValueError("a reader's own bug")
+
+    loop = asyncio.get_running_loop()
+    errors: list[dict[str, Any]] = []
+    loop.set_exception_handler(lambda _loop, context: errors.append(context))
+    try:
+        poller.add(a.fileno(), read_one)
+        b.send(b"bad")
+        await asyncio.sleep(0.05)
+        b.send(b"good")
+        await asyncio.sleep(0.05)
+        assert read == [b"bad", b"good"]
+        assert len(errors) == 1 and isinstance(errors[0]["exception"], ValueError)
+    finally:
+        loop.set_exception_handler(None)
+        poller.close()
+        a.close()
+        b.close()
+
+
+async def test_a_closed_link_leaves_the_networks_poller() -> None:
+    clock = ScaledClock(1.0)
+    net = MavlinkNetwork(["udpin://127.0.0.1:0", "udpin://127.0.0.1:0"], clock)
+    async with net:
+        assert len(net.poller.fds) == 2
+        first = net.links[0]
+        fd = first._sock.fileno()  # type: ignore[union-attr]
+        await first.__aexit__(None, None, None)
+        assert fd not in net.poller.fds and len(net.poller.fds) == 1

@@ -7,6 +7,7 @@ arm, takeoff, offboard/GUIDED, the 10 Hz policy loops and the landing.
 from __future__ import annotations
 
 import dataclasses
+import gc
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -35,6 +36,7 @@ MATRS = REPO_ROOT / "policies" / "pretrained" / "matrs-benchmark-10mb.pt"
 async def fly_mocks(
     scenario: Scenario, policy: Any, autopilot: str = "px4", faults: dict[int, Faults] | None = None,
     backend: str = "pymavlink", config: MissionConfig = CONFIG, mqtt: Any = None, speedup: float = SPEEDUP,
+    echo: Any = None,
 ) -> tuple[MissionResult, list[dict[str, Any]]]:
     clock = ScaledClock(speedup)
     base = free_base_port(scenario.num_uavs)
@@ -48,7 +50,7 @@ async def fly_mocks(
         else:
             fleet = MavlinkFleet(urls, frame, clock)
         async with fleet:
-            result = await Mission(scenario, policy, fleet, clock, config, mqtt=mqtt).run()
+            result = await Mission(scenario, policy, fleet, clock, config, mqtt=mqtt, echo=echo).run()
         return result, [v.snapshot() for v in mocks.vehicles]
 
 
@@ -64,8 +66,18 @@ def assert_complete_and_landed(result: MissionResult, mocks: list[dict[str, Any]
 
 @pytest.mark.slow
 async def test_planner_completes_against_px4_mocks(benchmark: Scenario) -> None:
-    result, mocks = await fly_mocks(benchmark, load_policy("planner", benchmark))
+    frozen_in_loop: list[int] = []
+
+    def echo(event: Any) -> None:
+        if event.kind == "mission":
+            frozen_in_loop.append(gc.get_freeze_count())
+
+    result, mocks = await fly_mocks(benchmark, load_policy("planner", benchmark), echo=echo)
     assert_complete_and_landed(result, mocks)
+    # The policy loop ran with what existed before it frozen out of the collector's passes,
+    # and gave it back afterwards.
+    assert frozen_in_loop and frozen_in_loop[0] > 10_000
+    assert gc.get_freeze_count() == 0
     ticks = result.ticks
     assert {t.mode for t in ticks} >= {"OFFBOARD"}
     # the loop ran on δt deadlines: consecutive ticks of one vehicle are one step apart mostly
