@@ -11,8 +11,9 @@
 3. Set each autopilot's horizontal speed limit to the scenario's v_max (`_set_speed_limits`;
    restored once landed, `MissionConfig.set_speed_limits`), arm, take off to H, enter
    offboard (PX4) / GUIDED (ArduPilot), hover until all are ready.
-4. The vehicles, in order of k, form G = min(K, MAX_PHASE_GROUPS) phase groups of consecutive
-   k; one asyncio task per group ticks on absolute deadlines t0 + phase_g + s·δt. A group's
+4. The vehicles, in order of k, form G phase groups of consecutive k (G = K up to
+   MAX_PHASE_GROUPS vehicles, else groups of up to VEHICLES_PER_GROUP); one asyncio task per
+   group ticks on absolute deadlines t0 + phase_g + s·δt. A group's
    tick checks each member (lost, operator override, autopilot mode, stalled, frozen), scores
    every member's tick from its measured position and speed (`fleet.mission.scoring`, in order
    of k), then makes one batched decision for the members that fly the policy: their
@@ -58,7 +59,7 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 
 from fleet.mavlink.geo import FieldFrame
-from fleet.mavlink.vehicle import CommandError, Fleet, ParamValue, Vehicle, read_firmware_limits
+from fleet.mavlink.vehicle import CommandError, Fleet, ParamValue, Vehicle, VehicleState, read_firmware_limits
 from fleet.mission.config import MissionConfig
 from fleet.mission.controller import Decisions, FleetController, altitude_hold_down_mps
 from fleet.mission.preflight import PreflightError, preflight_failures
@@ -87,12 +88,15 @@ LOOP_PHASE_SPREAD = 0.8
 the groups share the slot instead of all waking at once; the monitor snapshots the ledger
 after all of them."""
 MAX_PHASE_GROUPS = 10
-"""At most this many phase groups, whatever K. Each group's tick has a fixed cost (one policy
-call, one shield and kinematics pass, the torch conversions: a few hundred µs) paid 10 times a
-second, and holds the event loop for its members' share of the work; ten groups keep the first
-under 3 % of a core, and leave 8 ms between two groups' deadlines, several times the ≈ 3 ms
-a group of 30 (300 vehicles) takes. Every shipped scenario (K ≤ 6) stays one vehicle a group,
-ticking as a loop per vehicle did."""
+"""At most this many phase groups, whatever K; with K ≤ MAX_PHASE_GROUPS every vehicle is its
+own group (every shipped scenario, K ≤ 6, ticks as a loop per vehicle did)."""
+VEHICLES_PER_GROUP = 30
+"""Past MAX_PHASE_GROUPS vehicles, groups of up to this many, so G = ⌈K / 30⌉ (at most 10). A
+group's tick has a fixed cost besides its members' share: the numpy calls of one observation,
+policy, kinematics and shield pass, the peer snapshot, the ledger. Measured in the loop at 100
+vehicles (thread CPU time per tick): ≈ 1.4 ms fixed plus ≈ 0.12 ms per member, so ten groups
+of 10 spent 14 % of a core on the fixed part, four of 25 spend 6 %. A group of 30 holds the
+event loop ≈ 5 ms, a quarter of the 20 ms between four groups' deadlines."""
 MONITOR_PHASE = 0.9
 PEER_SNAPSHOT_S = 0.01
 """Oldest peer snapshot the shield uses (mission seconds): a 0.1 m error at 10 m/s, well
@@ -131,6 +135,29 @@ class _Slot:
     resume: asyncio.Task[None] | None = field(default=None, repr=False)
     resumes: int = 0
     mode_check_after_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class _PeerConstants:
+    """What the peer snapshot takes from each slot (in slot order) that stays put during the
+    loop: its state object, k, home (start) position and its autopilot's setpoint-loss
+    behaviour (`predict_peers`)."""
+
+    states: list[VehicleState]
+    ks: list[int]
+    home_xy_m: np.ndarray
+    hold_s: np.ndarray
+    returns_home: np.ndarray
+
+    @staticmethod
+    def of(slots: list[_Slot], scenario: Scenario) -> _PeerConstants:
+        ks = [slot.k for slot in slots]
+        return _PeerConstants(
+            [slot.vehicle.state for slot in slots], ks,
+            np.asarray(scenario.uav_start_xy_m, dtype=np.float64)[ks].reshape(-1, 2),
+            np.array([slot.vehicle.autopilot.setpoint_timeout_s() for slot in slots], dtype=np.float64),
+            np.array([slot.vehicle.autopilot.returns_home_on_setpoint_loss() for slot in slots], dtype=bool),
+        )
 
 
 class Mission:
@@ -172,6 +199,9 @@ class Mission:
         self.slots: list[_Slot] = []
         self.controller = FleetController(scenario, policy, self.frame, self.shield)
         self._snapshot: tuple[float, PeerPrediction, dict[int, int]] | None = None
+        self._peer_constants: _PeerConstants | None = None
+        self._peer_rows: tuple[list[int], dict[int, int]] = ([], {})
+        """The slots with a position (indices) and each one's k → its row in the snapshot."""
         self._late_loop = LateLoopEnvelope()
         self._last_tick_s: dict[int, float] = {}  # per phase group (its first k): when it last ticked
         self._stop = asyncio.Event()
@@ -529,11 +559,8 @@ class Mission:
             gc.unfreeze()
 
     def _groups(self) -> list[list[_Slot]]:
-        """The slots (in order of k) cut into min(K, MAX_PHASE_GROUPS) runs of consecutive k,
-        as even as they go."""
-        count = min(len(self.slots), MAX_PHASE_GROUPS)
-        bounds = [len(self.slots) * g // count for g in range(count + 1)] if count else [0]
-        return [self.slots[a:b] for a, b in itertools.pairwise(bounds)]
+        """The slots (in order of k) cut into the phase groups of `phase_group_bounds`."""
+        return [self.slots[a:b] for a, b in itertools.pairwise(phase_group_bounds(len(self.slots)))]
 
     def _phase(self, group: list[_Slot]) -> float:
         """0.8 δt · k / K for the group's first vehicle k: a vehicle alone keeps its own phase."""
@@ -602,22 +629,28 @@ class Mission:
         """Where every vehicle may be now, as arrays (the measured positions moved on by their
         age: a silent one flies on, then stops or returns home, in a growing bubble), and each
         vehicle's row; rebuilt at most every PEER_SNAPSHOT_S, since the groups tick in a burst
-        across the slot. The shield leaves each vehicle's own row out of its peers."""
+        across the slot. The shield leaves each vehicle's own row out of its peers.
+
+        Each group tick needs one, so a rebuild is one pass over the states; what does not
+        change during the loop (homes, setpoint timeouts, return-on-loss) is gathered once, and
+        the rows only when the set of vehicles with a position changes."""
         now = self.clock.now()
-        if self._snapshot is None or now - self._snapshot[0] > PEER_SNAPSHOT_S:
-            known = [o for o in self.slots if o.vehicle.state.has_position]
-            states = [o.vehicle.state for o in known]
-            peers = predict_peers(
-                np.array([s.xy_m for s in states], dtype=np.float64).reshape(-1, 2),
-                np.array([s.velocity_xy_mps for s in states], dtype=np.float64).reshape(-1, 2),
-                np.array([now - s.position_time_s + self.config.link_latency_s for s in states], dtype=np.float64),
-                np.asarray(self.scenario.uav_start_xy_m, dtype=np.float64)[[o.k for o in known]].reshape(-1, 2),
-                np.array([o.vehicle.autopilot.setpoint_timeout_s() for o in known], dtype=np.float64),
-                np.array([o.vehicle.autopilot.returns_home_on_setpoint_loss() for o in known], dtype=bool),
-                self.shield.brake_accel_mps2,
-            )
-            self._snapshot = (now, peers, {o.k: row for row, o in enumerate(known)})
-        return self._snapshot[1], self._snapshot[2]
+        if self._snapshot is not None and now - self._snapshot[0] <= PEER_SNAPSHOT_S:
+            return self._snapshot[1], self._snapshot[2]
+        if self._peer_constants is None:
+            self._peer_constants = _PeerConstants.of(self.slots, self.scenario)
+        c = self._peer_constants
+        isfinite = math.isfinite
+        known = [i for i, s in enumerate(c.states) if isfinite(s.latitude_deg)]  # VehicleState.has_position, inline
+        if known != self._peer_rows[0]:
+            self._peer_rows = (known, {c.ks[i]: row for row, i in enumerate(known)})
+        states = c.states
+        rows = np.array([(*states[i].xy_m, *states[i].velocity_xy_mps, states[i].position_time_s) for i in known],
+                        dtype=np.float64).reshape(-1, 5)
+        peers = predict_peers(rows[:, 0:2], rows[:, 2:4], now - rows[:, 4] + self.config.link_latency_s,
+                              c.home_xy_m[known], c.hold_s[known], c.returns_home[known], self.shield.brake_accel_mps2)
+        self._snapshot = (now, peers, self._peer_rows[1])
+        return peers, self._peer_rows[1]
 
     def _position_frozen(self, slot: _Slot, now: float) -> bool:
         """Whether the vehicle's position is too old to fly on; says so when that changes."""
@@ -854,6 +887,16 @@ async def _read_all_limits(vehicles: list[Vehicle]) -> list[tuple[dict[str, floa
     """Every vehicle's firmware limits, all vehicles at once (a name a firmware lacks costs
     its read timeout, once per vehicle, not once per fleet)."""
     return list(await asyncio.gather(*(read_firmware_limits(v) for v in vehicles)))
+
+
+def phase_group_bounds(vehicles: int) -> list[int]:
+    """Where K vehicles (in order of k) are cut into G runs of consecutive k, as even as they
+    go: [0, …, K], G + 1 bounds. G = K up to MAX_PHASE_GROUPS vehicles (each its own group),
+    else ⌈K / VEHICLES_PER_GROUP⌉, at most MAX_PHASE_GROUPS."""
+    if vehicles <= 0:
+        return [0]
+    count = vehicles if vehicles <= MAX_PHASE_GROUPS else min(MAX_PHASE_GROUPS, -(-vehicles // VEHICLES_PER_GROUP))
+    return [vehicles * g // count for g in range(count + 1)]
 
 
 def _freeze_garbage_collector() -> None:

@@ -142,7 +142,7 @@ def predict_peers(xy_m: np.ndarray, velocity_mps: np.ndarray, age_s: np.ndarray,
     coasting = np.minimum(age, hold)[:, None]
     ahead = xy + v * coasting
     silent = age > hold
-    speed = np.sqrt((v * v).sum(-1))
+    speed = np.sqrt(dot_xy(v, v))
     braking = np.where(silent, speed / (2.0 * accel_mps2), 0.0)[:, None]
     ahead = ahead + v * braking
     home = np.asarray(home_xy_m, dtype=np.float64).reshape(-1, 2)
@@ -194,14 +194,21 @@ def geofence_velocity(xy_m: np.ndarray, velocity_xy_mps: np.ndarray, config: Shi
     return np.minimum(np.maximum(velocity_xy_mps, -limits[..., 2:]), limits[..., :2])
 
 
+def dot_xy(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a · b over a last axis of two (x, y): what `(a * b).sum(-1)` gives, to the bit, in a
+    quarter of its time (numpy's reduction over an axis of two costs a loop set-up per pair,
+    which at a hundred peers was a tenth of the shield)."""
+    return a[..., 0] * b[..., 0] + a[..., 1] * b[..., 1]
+
+
 def nearest_on_segments(xy_m: np.ndarray, start_m: np.ndarray, end_m: np.ndarray) -> np.ndarray:
     """The point of each segment [start, end] ([P, 2] each) nearest to each of `xy_m` [..., 2]:
     [P, ..., 2] (peers first, so that sums over peers run in their order)."""
     along = end_m - start_m
-    length2 = (along * along).sum(-1)
+    length2 = dot_xy(along, along)
     shape = (len(start_m),) + (1,) * (np.ndim(xy_m) - 1)
     along_b, start_b = along.reshape(shape + (2,)), start_m.reshape(shape + (2,))
-    t = np.clip(((xy_m - start_b) * along_b).sum(-1) / np.maximum(length2, 1e-12).reshape(shape), 0.0, 1.0)
+    t = np.clip(dot_xy(xy_m - start_b, along_b) / np.maximum(length2, 1e-12).reshape(shape), 0.0, 1.0)
     return start_b + t[..., None] * along_b
 
 
@@ -231,10 +238,10 @@ def _separate(velocity_xy_mps: np.ndarray, peers_velocity_mps: np.ndarray, geome
     if geometry.offset_m.shape[0] == 0:
         return velocity_xy_mps
     offset = geometry.offset_m
-    dist = np.sqrt((offset * offset).sum(-1))  # [P, M]
+    dist = np.sqrt(dot_xy(offset, offset))  # [P, M]
     # Coincident positions have no direction; push apart along +x so the result is deterministic.
     unit = np.where(dist[..., None] > 1e-9, offset / np.maximum(dist, 1e-9)[..., None], np.array([1.0, 0.0]))
-    closing = ((velocity_xy_mps[None, :, :] - peers_velocity_mps[:, None, :]) * unit).sum(-1)
+    closing = dot_xy(velocity_xy_mps[None, :, :] - peers_velocity_mps[:, None, :], unit)
     gap = dist - config.safe_distance_m - config.separation_margin_m
     if peers_radius_m is not None:
         gap = gap - peers_radius_m[:, None]
@@ -294,7 +301,7 @@ def shield_setpoints(
     # sim.kinematics.separation_conflict's test for these vehicles' rows only: all K² pairs
     # would cost O(K²) per tick at a hundred vehicles.
     offset = geometry.offset_m
-    conflict = (((offset * offset).sum(-1) < config.safe_distance_m**2) & geometry.counts).any(0)
+    conflict = ((dot_xy(offset, offset) < config.safe_distance_m**2) & geometry.counts).any(0)
     flag = np.asarray(left_field, dtype=bool).reshape(-1) | conflict | moved_apart | fenced_in
     bad = ~np.isfinite(fenced).all(-1)
     if bad.any():
