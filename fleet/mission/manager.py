@@ -98,6 +98,8 @@ vehicles (thread CPU time per tick): ≈ 1.4 ms fixed plus ≈ 0.12 ms per membe
 of 10 spent 14 % of a core on the fixed part, four of 25 spend 6 %. A group of 30 holds the
 event loop ≈ 5 ms, a quarter of the 20 ms between four groups' deadlines."""
 MONITOR_PHASE = 0.9
+GC_FREEZE_EVERY_STEPS = 10
+"""The monitor freezes the loop's surviving objects every this many slots (`_freeze_young_survivors`)."""
 PEER_SNAPSHOT_S = 0.01
 """Oldest peer snapshot the shield uses (mission seconds): a 0.1 m error at 10 m/s, well
 under the GLOBAL_POSITION_INT period itself."""
@@ -776,6 +778,8 @@ class Mission:
             self._check_end(step)
             if self._stop.is_set():
                 return
+            if step % GC_FREEZE_EVERY_STEPS == 0:
+                _freeze_young_survivors()
             step = max(step + 1, math.floor((self.clock.now() - t0) / step_s))
 
     def _check_lost(self, now: float) -> None:
@@ -904,9 +908,19 @@ def _freeze_garbage_collector() -> None:
     (`gc.freeze`, undone by `gc.unfreeze` when the loop ends). The policy loop is the
     real-time part: a full collection walks every tracked object, the hundreds of thousands
     torch and numpy made at import among them, and held the event loop for ~150 ms at 100
-    vehicles, a tick of every group late. Frozen objects are the process's long-lived ones;
-    those made during the loop (its records) are collected as before."""
+    vehicles, a tick of every group late."""
     gc.collect()
+    gc.freeze()
+
+
+def _freeze_young_survivors() -> None:
+    """Collect the young generations, then freeze what survived: the loop's records, which
+    live until the summary. Without this they pile up in the oldest generation, whose full
+    collections come each time it grows by a quarter and walk all of it: at 300 vehicles
+    (3,000 records a second) three in 15 s, the longest 122 ms, and in a long mission seconds.
+    Cheap (the young generations hold at most a second's objects); a reference cycle of the
+    last second's garbage is kept until the loop ends (`gc.unfreeze`)."""
+    gc.collect(1)
     gc.freeze()
 
 

@@ -69,7 +69,7 @@ async def test_planner_completes_against_px4_mocks(benchmark: Scenario) -> None:
     frozen_in_loop: list[int] = []
 
     def echo(event: Any) -> None:
-        if event.kind == "mission":
+        if event.kind == "mission" or frozen_in_loop:
             frozen_in_loop.append(gc.get_freeze_count())
 
     result, mocks = await fly_mocks(benchmark, load_policy("planner", benchmark), echo=echo)
@@ -77,6 +77,8 @@ async def test_planner_completes_against_px4_mocks(benchmark: Scenario) -> None:
     # The policy loop ran with what existed before it frozen out of the collector's passes,
     # and gave it back afterwards.
     assert frozen_in_loop and frozen_in_loop[0] > 10_000
+    # ... and the records it made, once a second, so that they stay out of full collections.
+    assert max(frozen_in_loop) > frozen_in_loop[0]
     assert gc.get_freeze_count() == 0
     ticks = result.ticks
     assert {t.mode for t in ticks} >= {"OFFBOARD"}
