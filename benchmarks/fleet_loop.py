@@ -182,9 +182,10 @@ class JoinedFleet:
 
 
 def shard_sink(sink: Any, shard: Shard) -> Any:
-    """The log's frame sink under a shard's fleet-wide ids."""
-    if sink is None:
-        return None
+    """The log's frame sink under a shard's fleet-wide ids (the sink itself for the first
+    shard, whose ids are the fleet's: no extra call per frame that `fly` does not make)."""
+    if sink is None or shard.first == 0:
+        return sink
     return lambda system_id, direction, raw, time_s: sink(shard.global_id(system_id), direction, raw, time_s)
 
 
