@@ -192,3 +192,23 @@ def test_committed_planner_rows_are_what_the_planner_measures() -> None:
     assert int(row["lower_bound_steps"]) == result.lower_bound_steps
     assert float(row["collection_rate"]) == pytest.approx(result.collection_rate, abs=1e-6)
     assert float(row["energy_kj"]) == pytest.approx(sum(result.energy_j) / 1e3, abs=1e-3)
+
+
+def test_a_sweep_run_not_started_yet_is_no_run_in_table4(tmp_path: Path) -> None:
+    """A killed sweep's runs.csv lists the runs it never started (not finished, no episodes):
+    those cells are n/t, and they are not runs under way (no '*')."""
+    results = tmp_path / "results"
+    started = run_row("masac cpu", "benchmark-30mb", 0, 372, 1.0)
+    waiting = {key: "" for key in RUNS_FIELDS} | {k: started[k] for k in ("variant", "algorithm", "scenario", "preset")}
+    write_csv(results / "ablation-30mb" / "runs.csv", RUNS_FIELDS, [
+        started,
+        waiting | {"run_id": "masac-cpu-benchmark-30mb-s1", "seed": 1, "finished": False},
+        {key: "" for key in RUNS_FIELDS} | {"run_id": "fatcritic-cpu-benchmark-30mb-s0", "variant": "fatcritic cpu",
+                                            "algorithm": "fatcritic", "scenario": "benchmark-30mb", "preset": "cpu",
+                                            "seed": 0, "finished": False},
+    ])
+    table = blocks(results)["table4"]
+    rows = table_lines(table)
+    assert rows["ours: masac cpu"].startswith("| ours: masac cpu | n/t | n/t | 372 | n/t |")
+    assert rows["ours: fatcritic cpu"].startswith("| ours: fatcritic cpu | n/t | n/t | n/t | n/t |")
+    assert "*: a run still under way" not in table
