@@ -904,12 +904,14 @@ def phase_group_bounds(vehicles: int) -> list[int]:
 
 
 def _freeze_garbage_collector() -> None:
-    """Collect once, then leave every object made so far out of later collections
-    (`gc.freeze`, undone by `gc.unfreeze` when the loop ends). The policy loop is the
-    real-time part: a full collection walks every tracked object, the hundreds of thousands
-    torch and numpy made at import among them, and held the event loop for ~150 ms at 100
-    vehicles, a tick of every group late."""
-    gc.collect()
+    """Leave every object made so far out of later collections (`gc.freeze`, undone by
+    `gc.unfreeze` when the loop ends). The policy loop is the real-time part: a full
+    collection walks every tracked object, the hundreds of thousands torch and numpy made at
+    import among them, and held the event loop for ~150 ms at 100 vehicles, a tick of every
+    group late. No collection first: in a large process one takes ~0.3 s, which under
+    `--speedup 8` is over 2 mission seconds of silence from every vehicle as the loop starts
+    (seen in the test suite's process: all marked lost). The garbage it would have freed is
+    kept until the loop ends."""
     gc.freeze()
 
 
