@@ -230,10 +230,15 @@ def _percent(rate: str | float) -> str:
     return f"{100.0 * float(rate):.1f} %"
 
 
+def _started(row: dict[str, Any]) -> bool:
+    """Whether a sweep's run has begun (a run not started yet has no episodes in runs.csv)."""
+    return row.get("episodes") not in (None, "")
+
+
 def _cell(group: list[dict[str, Any]]) -> str:
     """One variant on one load: best over seeds; mean ± sd over the seeds that completed.
     A run of a sweep that has not started yet (no episodes) is no run."""
-    group = [r for r in group if r.get("episodes") not in (None, "")]
+    group = [r for r in group if _started(r)]
     if not group:
         return NOT_TRAINED
     done = [float(r["best_steps"]) for r in group if r.get("best_steps") not in (None, "")]
@@ -277,7 +282,7 @@ def table4(runs: dict[str, list[dict[str, Any]]], shipped: list[dict[str, str]] 
                             "paper, Table 4" + (" and 6" if "medium" in steps else "")]))
     notes = [f"{DASH}: not completed (best collection in brackets); {NOT_TRAINED}: no run here; "
              "several seeds: the best, then mean ± sd over the seeds that completed; empty: not in the paper."]
-    if any(not row["finished"] and row.get("episodes") not in (None, "") for _, row in unique.values()):
+    if any(not row["finished"] and _started(row) for _, row in unique.values()):
         notes.append("*: a run still under way when its folder was collected (its best so far).")
     return "\n".join(lines) + "\n\n" + " ".join(notes) + "\n"
 

@@ -202,8 +202,6 @@ class Mission:
         self.controller = FleetController(scenario, policy, self.frame, self.shield)
         self._snapshot: tuple[float, PeerPrediction, dict[int, int]] | None = None
         self._peer_constants: _PeerConstants | None = None
-        self._peer_rows: tuple[list[int], dict[int, int]] = ([], {})
-        """The slots with a position (indices) and each one's k → its row in the snapshot."""
         self._late_loop = LateLoopEnvelope()
         self._last_tick_s: dict[int, float] = {}  # per phase group (its first k): when it last ticked
         self._stop = asyncio.Event()
@@ -634,25 +632,22 @@ class Mission:
         across the slot. The shield leaves each vehicle's own row out of its peers.
 
         Each group tick needs one, so a rebuild is one pass over the states; what does not
-        change during the loop (homes, setpoint timeouts, return-on-loss) is gathered once, and
-        the rows only when the set of vehicles with a position changes."""
+        change during the loop (homes, setpoint timeouts, return-on-loss) is gathered once."""
         now = self.clock.now()
         if self._snapshot is not None and now - self._snapshot[0] <= PEER_SNAPSHOT_S:
             return self._snapshot[1], self._snapshot[2]
         if self._peer_constants is None:
             self._peer_constants = _PeerConstants.of(self.slots, self.scenario)
         c = self._peer_constants
-        isfinite = math.isfinite
-        known = [i for i, s in enumerate(c.states) if isfinite(s.latitude_deg)]  # VehicleState.has_position, inline
-        if known != self._peer_rows[0]:
-            self._peer_rows = (known, {c.ks[i]: row for row, i in enumerate(known)})
         states = c.states
+        known = [i for i, s in enumerate(states) if s.has_position]
+        row_of_k = {c.ks[i]: row for row, i in enumerate(known)}
         rows = np.array([(*states[i].xy_m, *states[i].velocity_xy_mps, states[i].position_time_s) for i in known],
                         dtype=np.float64).reshape(-1, 5)
         peers = predict_peers(rows[:, 0:2], rows[:, 2:4], now - rows[:, 4] + self.config.link_latency_s,
                               c.home_xy_m[known], c.hold_s[known], c.returns_home[known], self.shield.brake_accel_mps2)
-        self._snapshot = (now, peers, self._peer_rows[1])
-        return peers, self._peer_rows[1]
+        self._snapshot = (now, peers, row_of_k)
+        return peers, row_of_k
 
     def _position_frozen(self, slot: _Slot, now: float) -> bool:
         """Whether the vehicle's position is too old to fly on; says so when that changes."""

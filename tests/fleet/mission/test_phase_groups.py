@@ -4,11 +4,9 @@ from __future__ import annotations
 
 import itertools
 
-import numpy as np
 import pytest
 
 from fleet.mission.manager import MAX_PHASE_GROUPS, VEHICLES_PER_GROUP, phase_group_bounds
-from fleet.mission.shield import dot_xy
 
 
 def sizes(vehicles: int) -> list[int]:
@@ -40,9 +38,3 @@ def test_groups_cover_every_vehicle_once_in_order_as_even_as_they_go(vehicles: i
 
 def test_no_vehicles_no_groups() -> None:
     assert sizes(0) == []
-
-
-def test_dot_xy_is_the_sum_over_the_last_axis_to_the_bit() -> None:
-    rng = np.random.default_rng(3)
-    a, b = rng.normal(size=(2, 100, 10, 2)) * np.array([1e-3, 1e3])
-    assert np.array_equal(dot_xy(a, b).view(np.int64), (a * b).sum(-1).view(np.int64))

@@ -9,6 +9,7 @@ from fleet.mission.shield import (
     LateLoopEnvelope,
     ShieldConfig,
     braking_speed_mps,
+    dot_xy,
     predict_peers,
     shield_setpoint,
     shield_setpoints,
@@ -235,3 +236,9 @@ def test_a_late_loop_brakes_earlier_at_the_fence() -> None:
         return shield_setpoint(np.array([100.0, 185.0]), np.array([0.0, 8.0]), NONE, NONE, False, config, age_s).velocity_xy_mps[1]
 
     assert allowed(0.2 + envelope.value(10.0)) < allowed(0.2) < 8.0
+
+
+def test_dot_xy_is_the_sum_over_the_last_axis_to_the_bit() -> None:
+    rng = np.random.default_rng(3)
+    a, b = rng.normal(size=(2, 100, 10, 2)) * np.array([1e-3, 1e3])
+    assert np.array_equal(dot_xy(a, b).view(np.int64), (a * b).sum(-1).view(np.int64))
