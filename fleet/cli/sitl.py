@@ -362,8 +362,8 @@ def cli_main(args: argparse.Namespace) -> int:
                   flush=True)
             while not fleet.all_exited():
                 for message in fleet.newly_exited():
+                    status = EXIT_FAILED  # first: a Ctrl-C right after the line must not lose it
                     print(f"error: {message}", file=sys.stderr, flush=True)
-                    status = EXIT_FAILED
                 time.sleep(0.2)
             for message in fleet.newly_exited():
                 print(f"error: {message}", file=sys.stderr, flush=True)
