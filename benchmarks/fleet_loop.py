@@ -236,12 +236,12 @@ def process_cpu_s(pid: int) -> float:
 STAGES = ("socket reads", "frame parsing", "telemetry state", "observation", "policy", "shield",
           "setpoint send", "scoring", "records", "log", "MQTT", "mission loop", "asyncio/other")
 _BY_FUNCTION = {
-    "_read_datagram": "socket reads", "_drain": "socket reads", "_read_serial": "socket reads",
+    "_read_datagram": "socket reads", "_drain": "socket reads", "_window_ended": "socket reads",
+    "_watch": "socket reads", "_read_serial": "socket reads",
     "_keep_tcp": "socket reads",
     "_receive": "frame parsing", "_scan": "frame parsing", "_accept": "frame parsing",
     "decode_frame": "frame parsing", "frame_crc_ok": "frame parsing", "_next_magic": "frame parsing",
     "_frame_size": "frame parsing", "count_rx": "frame parsing", "_route": "frame parsing",
-    "_route_skipped": "frame parsing",
     "send": "setpoint send", "_send_datagram": "setpoint send", "send_velocity_ned": "setpoint send",
     "send_heartbeat": "setpoint send", "_send_heartbeats": "setpoint send",
     "_peers": "shield", "_fleet_snapshot": "shield", "_record": "records", "observation": "observation",

@@ -21,7 +21,7 @@ as field tuples (`subscribe(..., on_fields=...)`) by the same path without the o
 (`decode_fields`). The UDP sockets of a network are read together (`DatagramPoller`): one
 epoll of theirs is watched by the event loop; each wake-up reads one datagram from every
 socket that has one, again until none has, then lets the next ones gather for
-RECEIVE_WINDOW_S before it watches again, so a busy fleet costs one loop turn per window
+RECEIVE_WINDOW_S before it looks again, so a busy fleet costs one loop turn per window
 instead of one per datagram. A datagram that is one whole frame is accepted without the
 frame scan. `send_payload` sends a message packed
 into its payload by the caller (the setpoints), as `send` would frame it. A TCP link connects in the background, retrying until the vehicle
@@ -91,8 +91,6 @@ FrameHandler = Callable[[int, float], None]
 """(message id, mission time) of a frame of a known id its subscriber does not decode."""
 FieldsHandler = Callable[[tuple[Any, ...], float], None]
 """(a flat message's fields in declaration order, mission time of arrival): no message object."""
-SkippedHandler = Callable[[int, int, float], None]
-"""(system id, message id, mission time) of a frame of a known id that was not decoded."""
 KNOWN_IDS: Container[int] = mavlink.mavlink_map
 """Every id the pinned dialect can decode (and checksum: it knows their CRC extra)."""
 DISCOVERY_IDS = frozenset({mavlink.MAVLINK_MSG_ID_HEARTBEAT})
@@ -208,6 +206,8 @@ class DecodeSet:
     """`flat_key(system, msgid)` → the handler that takes that system's messages of that id as
     field tuples (`decode_fields`): the ids a subscriber reads most often, without building a
     pymavlink object per frame."""
+    skipped: dict[int, FrameHandler] = field(default_factory=dict)
+    """System id → the handler of its frames of known ids that are not decoded (id, time)."""
 
 
 def flat_key(system: int, msgid: int) -> int:
@@ -320,8 +320,11 @@ class DatagramPoller:
     waiting, and again (at most UDP_READS_PER_WAKE times) until none has one: no read that
     finds the socket empty, since epoll says which have data. Then the poller stops watching
     for `window_s` mission seconds, so that the datagrams of a busy fleet are read in one
-    turn of the loop per window rather than one turn each. Asyncio only: created and used on
-    the running loop.
+    turn of the loop per window rather than one turn each. At the window's end it looks
+    once: datagrams waiting are read at once and the next window begins, still without
+    watching (a busy fleet costs one timer per window, not a reader removed and added again:
+    ~12 µs hot, ~90 µs measured in a mission's loop); only a window that ends with nothing
+    waiting watches again. Asyncio only: created and used on the running loop.
     """
 
     def __init__(self, clock: ScaledClock, window_s: float = RECEIVE_WINDOW_S) -> None:
@@ -333,7 +336,7 @@ class DatagramPoller:
         self._watching = False
         self._resume: asyncio.TimerHandle | None = None
         self.wakeups = 0
-        """Wake-ups so far (each one pass or more over the sockets with data)."""
+        """Turns of the loop so far that read datagrams (each one pass or more over the sockets with data)."""
 
     def add(self, fd: int, read_one: Callable[[], None]) -> None:
         if self._loop is None:
@@ -372,6 +375,16 @@ class DatagramPoller:
         self._loop.add_reader(self._epoll.fileno(), self._drain)
         self._watching = True
 
+    def _window_ended(self) -> None:
+        """Read what came during the window, or watch again if nothing did."""
+        self._resume = None
+        if self._epoll.closed or self._loop is None:
+            return
+        if self._epoll.poll(0):
+            self._drain()
+        else:
+            self._watch()
+
     def _drain(self) -> None:
         assert self._loop is not None
         self.wakeups += 1
@@ -386,17 +399,18 @@ class DatagramPoller:
                     if read_one is not None:
                         read_one()
         finally:
-            # Whatever a reader raised, reading must go on: watch again after the window.
-            self._loop.remove_reader(self._epoll.fileno())
-            self._watching = False
-            self._resume = self._loop.call_later(self.clock.real_seconds(self.window_s), self._watch)
+            # Whatever a reader raised, reading must go on: look again after the window.
+            if self._watching:
+                self._loop.remove_reader(self._epoll.fileno())
+                self._watching = False
+            self._resume = self._loop.call_later(self.clock.real_seconds(self.window_s), self._window_ended)
 
 
 class MavlinkLink:
     """One MAVLink connection; an async context manager that owns its socket or device.
 
     `on_message(msg, time)` is called for every decoded message (those `decode` names for its
-    sender), `on_skipped(system, msgid, time)` for every other frame of a known id; `send(msg,
+    sender), `decode.skipped[system](msgid, time)` for every other frame of a known id; `send(msg,
     system_id)` packs one message as our GCS (system 255) and sends it towards that system (for
     udpin, to the address its packets last came from).
     """
@@ -408,13 +422,11 @@ class MavlinkLink:
         on_message: MessageHandler,
         frame_sink: FrameSink | None = None,
         decode: DecodeSet | None = None,
-        on_skipped: SkippedHandler | None = None,
         poller: DatagramPoller | None = None,
     ) -> None:
         self.address = parse_link_url(url)
         self.clock = clock
         self._on_message = on_message
-        self._on_skipped = on_skipped
         self._frame_sink = frame_sink
         self.decode = decode if decode is not None else DecodeSet()
         self._tx = mavlink.MAVLink(None, srcSystem=GCS_SYSTEM_ID, srcComponent=GCS_COMPONENT_ID)
@@ -661,8 +673,9 @@ class MavlinkLink:
             self._on_message(msg, now)
         elif known:
             self._peer_of_system[system] = peer
-            if self._on_skipped is not None:
-                self._on_skipped(system, msgid, now)
+            skipped = decode.skipped.get(system)
+            if skipped is not None:
+                skipped(msgid, now)
         elif len(stats.foreign_ids) < MAX_FOREIGN_IDS:  # bounded: garbage can look like any id
             stats.foreign_ids.add(msgid)
         return True
@@ -784,11 +797,10 @@ class MavlinkNetwork:
         """Shared by the links: what each system's subscriber reads, HEARTBEAT for the rest."""
         self.poller = DatagramPoller(clock)
         """Reads every UDP link's socket (one wake-up per window for the whole fleet)."""
-        self.links = [MavlinkLink(url, clock, self._route, frame_sink, self.decode, self._route_skipped, self.poller)
+        self.links = [MavlinkLink(url, clock, self._route, frame_sink, self.decode, self.poller)
                       for url in urls]
         self._link_of_system: dict[int, MavlinkLink] = {}
         self._handlers: dict[int, MessageHandler] = {}
-        self._frame_handlers: dict[int, FrameHandler] = {}
         self._heartbeats: dict[int, Any] = {}
         self._on_new_system = on_new_system
         self._new_system = asyncio.Event()
@@ -848,11 +860,6 @@ class MavlinkNetwork:
         """System id → its first autopilot HEARTBEAT, for every vehicle heard so far."""
         return dict(self._heartbeats)
 
-    def _route_skipped(self, system: int, msgid: int, now: float) -> None:
-        handler = self._frame_handlers.get(system)
-        if handler is not None:
-            handler(msgid, now)
-
     def subscribe(self, system_id: int, handler: MessageHandler, message_ids: Iterable[int] | None = None,
                   on_frame: FrameHandler | None = None, on_fields: Mapping[int, FieldsHandler] | None = None) -> None:
         """`handler` gets the system's messages of `message_ids` decoded (every known id when
@@ -866,9 +873,9 @@ class MavlinkNetwork:
             raise ValueError(f"message ids {bad} cannot be taken as field tuples (not flat, or HEARTBEAT)")
         self._handlers[system_id] = handler
         if on_frame is None:
-            self._frame_handlers.pop(system_id, None)
+            self.decode.skipped.pop(system_id, None)
         else:
-            self._frame_handlers[system_id] = on_frame
+            self.decode.skipped[system_id] = on_frame
         self.decode.of_system[system_id] = (
             KNOWN_IDS if message_ids is None else DISCOVERY_IDS | {i for i in message_ids if i in KNOWN_IDS})
         flat = self.decode.flat

@@ -263,7 +263,7 @@ class MavlinkVehicle(Vehicle):
             mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: self._on_gps_fields,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._on_extended_state_fields,
         }
-        network.subscribe(system_id, self._on_message, self.message_ids, self._on_frame, self._field_handlers)
+        network.subscribe(system_id, self._on_message, self.message_ids, self._heard, self._field_handlers)
 
     @property
     def message_ids(self) -> frozenset[int]:
@@ -280,13 +280,10 @@ class MavlinkVehicle(Vehicle):
         if handler is not None:
             handler(msg, now)
 
-    def _on_frame(self, msgid: int, now: float) -> None:
-        """A frame of an id we do not read: the vehicle is heard, and so is that stream
-        (`_watch_streams` requests a requested stream again only when it stops coming)."""
-        self._heard(msgid, now)
-
     def _heard(self, msgid: int, now: float) -> None:
-        """What every frame of the vehicle's says, decoded or not: it and its stream are alive."""
+        """What every frame of the vehicle's says, decoded or not: it and its stream are alive
+        (`_watch_streams` requests a requested stream again only when it stops coming). The
+        network calls it for each frame of an id we do not read."""
         self.state.last_heard_s = now
         self._heard_s[msgid] = now
 
