@@ -21,6 +21,7 @@ own mock process (`agrifleet mock --first-vehicle`, ids 1..n on its own ports) a
     .venv/bin/python benchmarks/fleet_loop.py --vehicles 30 --profile    # CPU per stage
     .venv/bin/python benchmarks/fleet_loop.py --backend mavsdk --loop uvloop
     .venv/bin/python benchmarks/fleet_loop.py --vehicles 300 --pin          # fleet alone on one core
+    .venv/bin/python benchmarks/fleet_loop.py --vehicles 300 --pin --realtime   # … that nothing else preempts
     .venv/bin/python benchmarks/fleet_loop.py --vehicles 30 --mock-streams sitl [--trim-streams]
 
 `--mock-streams sitl` makes each mock PX4 send what PX4 SITL sends on its API port (~220
@@ -220,6 +221,28 @@ class Pinning:
     def describe(self) -> str:
         return f"mission on core {','.join(map(str, sorted(self.mission)))}, mocks and log writer on " \
                f"{','.join(map(str, sorted(self.others)))}"
+
+
+REALTIME_PRIORITY = 10
+"""SCHED_FIFO priority of the mission's process under `--realtime`: above every normal task,
+below the kernel's threaded interrupts (50). The kernel's RT throttling still leaves others 5 %."""
+
+
+def take_realtime_priority() -> str | None:
+    """`--realtime`: every thread of this process (and those it starts later) under SCHED_FIFO,
+    so that the machine's other work (a training, a browser) cannot preempt the loop in the
+    middle of a tick; what it starts (mocks, the log's writer) gets the normal policy back
+    (SCHED_RESET_ON_FORK). None when done, else why not (it needs root or CAP_SYS_NICE)."""
+    param = os.sched_param(REALTIME_PRIORITY)
+    try:
+        for task in os.listdir("/proc/self/task"):
+            with contextlib.suppress(ProcessLookupError):
+                os.sched_setscheduler(int(task), os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
+    except PermissionError:
+        return "SCHED_FIFO needs root or CAP_SYS_NICE"
+    except (AttributeError, OSError) as exc:
+        return f"SCHED_FIFO refused ({exc})"
+    return None
 
 
 def process_cpu_s(pid: int) -> float:
@@ -513,7 +536,8 @@ def print_table(rows: list[dict[str, Any]], steps: int) -> None:
     first = rows[0]
     print(f"fleet loop, δt = 0.1 s, mocks in other processes, policy {first['policy']}, backend {first['backend']}, "
           f"{steps} steps, log {'on' if first.get('log_bytes') is not None else 'off'}, "
-          f"{'pinned: ' + first['pinned'] if first.get('pinned') else 'not pinned'}, mock streams {first['mock_streams']}"
+          f"{'pinned: ' + first['pinned'] if first.get('pinned') else 'not pinned'}"
+          f"{', SCHED_FIFO' if first.get('realtime') else ''}, mock streams {first['mock_streams']}"
           f"{', trimmed' if first['trim_streams'] else ''}")
     print(f"baseline: pymavlink decodes one GLOBAL_POSITION_INT frame in {first['library_decode_us']:.2f} µs here "
           f"({ISSUE_DECODE_US:g} µs where the targets were set)")
@@ -563,6 +587,8 @@ def main() -> None:
     parser.add_argument("--verbose", action="store_true", help="the mission's events on stderr as they happen")
     parser.add_argument("--pin", action="store_true",
                         help="this process alone on one core, the mocks and the log writer on the others (≥ 2 cores)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="this process under SCHED_FIFO (root or CAP_SYS_NICE), so nothing else on its core preempts it")
     parser.add_argument("--mock-streams", choices=["default", "sitl"], default="default",
                         help="the mocks' PX4 stream set: theirs, or all PX4 SITL sends on its API port (~220 frames/s)")
     parser.add_argument("--trim-streams", action="store_true", help="fly as `fly --trim-streams`: stop the streams not read")
@@ -576,6 +602,8 @@ def main() -> None:
         print("--pin: fewer than two cores allowed; not pinned", file=sys.stderr)
     if pin is not None:
         pin.pin_self()  # before any child: the mocks and the writer are then placed on the others
+    if args.realtime and (refused := take_realtime_priority()) is not None:
+        parser.error(f"--realtime: {refused}")
     decode_us = library_decode_us()  # before any mock runs: the machine as the loop finds it
     rows = []
     for n in counts:
@@ -583,6 +611,7 @@ def main() -> None:
             row = runner.run(measure(n, steps, args.policy, args.backend, not args.no_log, args.profile, args.shard,
                                      args.verbose, pin, args.mock_streams, args.trim_streams))
         row["loop"] = args.loop
+        row["realtime"] = args.realtime
         rows.append(judge(row, decode_us))
         # One line per row as it ends (a 300-vehicle row takes minutes); stdout stays the result.
         print(f"{n} vehicles: " + (row["error"] if "error" in row else

@@ -1,10 +1,11 @@
 """benchmarks/fleet_loop.py's own logic: shards past MAVLink's 8-bit system ids, the joined
-fleet over them, the attribution of profiled CPU to stages, and `--pin`'s placement."""
+fleet over them, the attribution of profiled CPU to stages, `--pin`'s placement and `--realtime`."""
 
 from __future__ import annotations
 
 import asyncio
 import gc
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -97,6 +98,30 @@ def test_pin_puts_the_mission_alone_on_one_core_and_what_it_starts_on_the_others
     finally:
         child.kill()
         child.wait()
+
+
+def test_realtime_is_the_mission_process_alone_not_what_it_starts() -> None:
+    """`--realtime` puts the loop under SCHED_FIFO (where the user may) and gives what it starts
+    the normal policy back; in a child process, so that this one stays as it is."""
+    import subprocess
+    import sys
+
+    code = (
+        "import os, subprocess, sys\n"
+        "from benchmarks.fleet_loop import take_realtime_priority\n"
+        "refused = take_realtime_priority()\n"
+        "child = subprocess.run([sys.executable, '-c', 'import os; print(os.sched_getscheduler(0))'],\n"
+        "                       capture_output=True, text=True, check=True).stdout.strip()\n"
+        "print(repr(refused), os.sched_getscheduler(0) & ~os.SCHED_RESET_ON_FORK == os.SCHED_FIFO,\n"
+        "      child == str(os.SCHED_OTHER), sep='|')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True,
+                         cwd=Path(__file__).resolve().parents[2]).stdout.strip()
+    refused, fifo, child_normal = out.split("|")
+    if refused == "None":
+        assert fifo == "True" and child_normal == "True"
+    else:
+        assert "SCHED_FIFO" in refused and fifo == "False"
 
 
 def test_the_cpu_target_is_judged_in_ms_and_in_decodes_of_the_baseline() -> None:
