@@ -6,6 +6,9 @@ import asyncio
 import logging
 import socket
 import struct
+import threading
+import time
+from collections.abc import Callable
 from typing import Any
 
 import pytest
@@ -407,6 +410,55 @@ async def test_datagrams_of_many_links_all_arrive_in_fewer_wake_ups_than_datagra
         await asyncio.sleep(0.3)
         assert got == {p.mav.srcSystem: 50 for p in peers}
         assert net.poller.wakeups - wakeups_before <= 10
+
+
+async def test_the_poller_stays_on_its_window_timer_while_datagrams_keep_coming() -> None:
+    """A steady stream is read window by window without the loop watching the epoll again
+    each time (a reader removed and added per window cost ~90 µs in a mission's loop); once
+    the stream stops the poller watches again, so a lone datagram later is read at once."""
+    clock = ScaledClock(1.0)
+    poller = DatagramPoller(clock, window_s=0.005)
+    a, b = socket.socketpair(socket.AF_UNIX, socket.SOCK_DGRAM)
+    a.setblocking(False)
+    read: list[bytes] = []
+    loop = asyncio.get_running_loop()
+    watched = []
+    add_reader = loop.add_reader
+
+    def counting_add_reader(fd: Any, callback: Any, *args: Any) -> None:
+        watched.append(fd)
+        add_reader(fd, callback, *args)
+
+    def stream() -> None:  # a datagram every ~1 ms for ~0.3 s, off the loop: ~60 windows
+        for i in range(300):
+            b.send(b"%d" % i)
+            time.sleep(0.001)
+
+    async def until(condition: Callable[[], bool]) -> None:
+        deadline = time.monotonic() + 5.0
+        while not condition():
+            assert time.monotonic() < deadline
+            await asyncio.sleep(0.001)
+
+    loop.add_reader = counting_add_reader  # type: ignore[method-assign]
+    try:
+        poller.add(a.fileno(), lambda: read.append(a.recv(64)))
+        sender = threading.Thread(target=stream)
+        sender.start()
+        await until(lambda: not sender.is_alive())
+        await until(lambda: len(read) == 300)
+        # The first watch, and one after each window that happened to end with none waiting.
+        assert len(watched) <= 15
+        await until(lambda: poller._watching)  # quiet: it watches again instead of a timer
+        watches = len(watched)
+        b.send(b"late")
+        await until(lambda: read[-1] == b"late")
+        assert len(watched) == watches
+    finally:
+        loop.add_reader = add_reader  # type: ignore[method-assign]
+        poller.close()
+        a.close()
+        b.close()
 
 
 async def test_a_reader_that_raises_does_not_stop_the_poller() -> None:
