@@ -190,6 +190,11 @@ def shard_sink(sink: Any, shard: Shard) -> Any:
     return lambda system_id, direction, raw, time_s: sink(shard.global_id(system_id), direction, raw, time_s)
 
 
+def own_threads() -> list[int]:
+    """The thread ids of this process now (Linux /proc), for the calls that set one thread at a time."""
+    return [int(task) for task in os.listdir("/proc/self/task")]
+
+
 @dataclasses.dataclass(frozen=True)
 class Pinning:
     """`--pin`: the mission's process alone on one core, everything it starts (mocks, the log's
@@ -209,9 +214,9 @@ class Pinning:
 
     def pin_self(self) -> None:
         """This process on the mission's core: every thread it has (torch's too); later ones inherit."""
-        for task in os.listdir("/proc/self/task"):
+        for task in own_threads():
             with contextlib.suppress(ProcessLookupError):
-                os.sched_setaffinity(int(task), self.mission)
+                os.sched_setaffinity(task, self.mission)
 
     def place(self, pid: int) -> None:
         """Put one of the started processes on the other cores."""
@@ -235,9 +240,9 @@ def take_realtime_priority() -> str | None:
     (SCHED_RESET_ON_FORK). None when done, else why not (it needs root or CAP_SYS_NICE)."""
     param = os.sched_param(REALTIME_PRIORITY)
     try:
-        for task in os.listdir("/proc/self/task"):
+        for task in own_threads():
             with contextlib.suppress(ProcessLookupError):
-                os.sched_setscheduler(int(task), os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
+                os.sched_setscheduler(task, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, param)
     except PermissionError:
         return "SCHED_FIFO needs root or CAP_SYS_NICE"
     except (AttributeError, OSError) as exc:
