@@ -104,6 +104,9 @@ class TrainConfig:
     """Clip of MATD3's target policy smoothing noise."""
     eval_every_episodes: int = 20
     """Deterministic evaluation period, in finished training episodes."""
+    eval_jitter_starts: int = 0
+    """Starts jittered by ±`start_jitter_m` also flown at every evaluation (the same starts each
+    time), so `best.pt` is not a policy that completes only the fixed start (0 = none)."""
     init_checkpoint: str = ""
     """Warm start: a checkpoint whose actors the run starts from (same algorithm family, K, N
     and actor width; "" = from scratch). Its first evaluation is at episode 0, so `best.pt`
@@ -120,6 +123,10 @@ class TrainConfig:
             raise ValueError(f"dynamics_spread must be in [0, 1), got {self.dynamics_spread}")
         if not 0.0 <= self.demo_fraction <= 1.0:
             raise ValueError(f"demo_fraction must be in [0, 1], got {self.demo_fraction}")
+        if self.eval_jitter_starts < 0:
+            raise ValueError(f"eval_jitter_starts must be >= 0, got {self.eval_jitter_starts}")
+        if self.eval_jitter_starts > 0 and self.start_jitter_m <= 0.0:
+            raise ValueError(f"eval_jitter_starts = {self.eval_jitter_starts} needs start_jitter_m > 0 (it jitters by that much)")
         if self.algorithm in DDPG_ALGORITHMS and (self.bc_weight > 0.0 or self.bc_pretrain_updates > 0):
             raise ValueError(f"behaviour cloning (bc_weight, bc_pretrain_updates) is for the SAC learners, not {self.algorithm}")
 
@@ -133,6 +140,7 @@ class TrainConfig:
 # - reward ×0.1 in the target, so the entropy term at α₀ = 1 is not lost beside Q-values
 #   in the thousands (the team reward of one episode is ~4000);
 # - 4000 random-action transitions to seed the buffer; 600 episodes at most;
+# - every evaluation also flies 8 starts jittered like the training ones (see eval_key);
 # - one torch thread: layers this small gain little from a second thread, and on a
 #   shared 2-core machine two spinning OpenMP threads per process cost several-fold.
 CPU_PRESET: dict[str, Any] = {
@@ -154,6 +162,7 @@ CPU_PRESET: dict[str, Any] = {
     "head_width": 128,
     "episodes": 600,
     "eval_every_episodes": 16,
+    "eval_jitter_starts": 8,
     "threads": 1,
 }
 

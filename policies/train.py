@@ -14,9 +14,10 @@ are drawn around the scenario's `[dynamics]` (`sim.env.BatchedEnv`), so one chec
 with the real vehicle's lag and latency rather than only the fitted ones.
 
 Every `eval_every_episodes` finished episodes the actors are evaluated deterministically
-from the scenario's fixed start, on its nominal dynamics (as a flight would fly them); `best.pt` keeps the best such
-evaluation (full collection first, then fewest steps) and `summary.json` records the first
-time it reached 100 % collection.
+from the scenario's fixed start, on its nominal dynamics (as a flight would fly them), and
+from `eval_jitter_starts` starts jittered like the training ones; `best.pt` keeps the best
+evaluation (`eval_key`: full collection first, then enough jittered starts completed, then
+fewest steps) and `summary.json` records the first time it reached 100 % collection.
 
 Outputs in --out: metrics.csv (one row per finished training episode), eval.csv,
 learning_curve.png (Figure 4/5 style), last.pt (full learner state, for --resume), best.pt,
@@ -91,7 +92,7 @@ def resolve_device(name: str) -> torch.device:
 
 
 METRICS_FIELDS = ["episode", "env_steps", "wall_s", "reward", "collection_rate", "completion_steps", "energy_kj", "safety_events"]
-EVAL_FIELDS = ["episode", "env_steps", "wall_s", "collection_rate", "completion_steps", "reward"]
+EVAL_FIELDS = ["episode", "env_steps", "wall_s", "collection_rate", "completion_steps", "reward", "jittered_completed"]
 
 
 @dataclass
@@ -101,16 +102,30 @@ class Progress:
     episodes: int = 0
     env_steps: int = 0
     wall_s: float = 0.0
-    best_key: list[float] = field(default_factory=lambda: [-1.0, -math.inf])
+    best_key: list[float] = field(default_factory=lambda: [-1.0, 0.0, -math.inf])
     best: dict[str, Any] | None = None
     first_solved: dict[str, Any] | None = None
     last_eval: dict[str, Any] | None = None
 
 
-def eval_key(result: EvalResult) -> list[float]:
-    """Ordering of evaluations: higher collection first, then fewer completion steps."""
+def jittered_completed(result: EvalResult | None) -> int:
+    """How many of the jittered evaluation starts collected everything (0 without any)."""
+    if result is None:
+        return 0
+    return sum(e.completion_steps is not None for e in result.episodes)
+
+
+def eval_key(result: EvalResult, jittered: EvalResult | None = None) -> list[float]:
+    """Ordering of evaluations: higher collection from the fixed start first; then jittered
+    starts completed, counted up to half of them; then fewer completion steps.
+
+    The cap: a policy that fails most of the starts a field gives it is no candidate whatever
+    its fixed-start figure, but beyond half of them the fixed start's steps (Table 4's metric)
+    decide, so robustness does not buy a slower checkpoint."""
     steps = result.completion_steps
-    return [round(result.collection_rate, 6), -float(steps) if steps is not None else -math.inf]
+    enough = math.ceil(len(jittered.episodes) / 2) if jittered is not None else 0
+    return [round(result.collection_rate, 6), float(min(jittered_completed(jittered), enough)),
+            -float(steps) if steps is not None else -math.inf]
 
 
 def moving_average(values: list[float], window: int) -> list[float]:
@@ -177,18 +192,16 @@ class CsvLog:
         self.close()
 
 
-def _truncate_csv(path: Path, episodes: int) -> None:
-    """On --resume, drop rows written after the checkpoint (a killed run may have got further)."""
+def _truncate_csv(path: Path, episodes: int, columns: list[str]) -> None:
+    """On --resume, drop rows written after the checkpoint (a killed run may have got further),
+    and rewrite the rest in `columns` (a run begun before a column existed leaves it empty)."""
     if not path.exists():
         return
     with path.open() as f:
         rows = list(csv.DictReader(f))
-        columns = rows[0].keys() if rows else None
-    if columns is None:
-        return
     kept = [r for r in rows if int(r["episode"]) <= episodes]
     with path.open("w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(columns))
+        writer = csv.DictWriter(f, fieldnames=columns, restval="", extrasaction="ignore")
         writer.writeheader()
         writer.writerows(kept)
 
@@ -237,9 +250,11 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
             raise CheckpointError(f"{out / 'last.pt'}: holds no learner state to resume from")
         learner.load_state_dict(payload["learner"])
         progress = Progress(**payload["progress"]["counters"])
+        if len(progress.best_key) == 2:  # recorded before jittered evaluations: none completed
+            progress.best_key = [progress.best_key[0], 0.0, progress.best_key[1]]
         torch.set_rng_state(payload["learner"]["torch_rng"])
-        for name in ("metrics.csv", "eval.csv"):
-            _truncate_csv(out / name, progress.episodes)
+        for name, columns in (("metrics.csv", METRICS_FIELDS), ("eval.csv", EVAL_FIELDS)):
+            _truncate_csv(out / name, progress.episodes, columns)
 
     # The wall clock starts before the demonstrations are flown: they are part of the cost.
     start_wall = time.perf_counter() - progress.wall_s
@@ -281,6 +296,10 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
         keep best.pt, the first 100 % and the early stop it sets."""
         nonlocal stop_at
         result = evaluate(scenario, policy, episodes=1, seed=config.seed)
+        jittered = None
+        if config.eval_jitter_starts > 0:
+            jittered = evaluate(scenario, policy, episodes=config.eval_jitter_starts, seed=config.seed,
+                                start_jitter_m=config.start_jitter_m)
         record = {
             "episode": progress.episodes,
             "env_steps": progress.env_steps,
@@ -288,10 +307,11 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
             "collection_rate": round(result.collection_rate, 6),
             "completion_steps": result.completion_steps if result.completion_steps is not None else "",
             "reward": round(float(result.to_json()["reward"]), 3),
+            "jittered_completed": jittered_completed(jittered) if jittered is not None else "",
         }
         evals.write(record)
         progress.last_eval = record
-        key = eval_key(result)
+        key = eval_key(result, jittered)
         if key > progress.best_key:
             progress.best_key = key
             progress.best = record
@@ -406,8 +426,9 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
 def _eval_text(record: dict[str, Any] | None) -> str:
     if record is None:
         return "-"
-    steps = record["completion_steps"]
-    return f"{100 * record['collection_rate']:.0f}%" + (f"/{steps}" if steps != "" else "")
+    steps, jittered = record["completion_steps"], record.get("jittered_completed", "")
+    return (f"{100 * record['collection_rate']:.0f}%" + (f"/{steps}" if steps != "" else "")
+            + (f" jit {jittered}" if jittered != "" else ""))
 
 
 def _write_summary(

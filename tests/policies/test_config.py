@@ -49,3 +49,11 @@ def test_behaviour_cloning_is_refused_for_the_deterministic_learners_and_a_share
     with pytest.raises(ValueError, match=r"demo_fraction must be in \[0, 1\], got 1.5"):
         make_config("cpu", demo_fraction=1.5)
     assert make_config("cpu-demos", algorithm="matd3", bc_weight=0.0, bc_pretrain_updates=0).demo_episodes == 16
+
+
+def test_jittered_evaluation_starts_need_a_jitter() -> None:
+    assert make_config("cpu").eval_jitter_starts == 8 and make_config("paper").eval_jitter_starts == 0
+    with pytest.raises(ValueError, match="eval_jitter_starts = 4 needs start_jitter_m > 0"):
+        make_config("paper", eval_jitter_starts=4)
+    with pytest.raises(ValueError, match="eval_jitter_starts must be >= 0, got -1"):
+        make_config("cpu", eval_jitter_starts=-1)

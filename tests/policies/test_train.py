@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import csv
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
+import torch
 
 from fleet.cli.main import main as agrifleet
 from policies.checkpoint import read_checkpoint
 from policies.config import ALGORITHMS, make_config
-from policies.train import train
+from policies.evaluate import EpisodeResult, EvalResult
+from policies.train import eval_key, train
 from sim.scenario import Scenario, parse_scenario, with_dynamics
 
 TINY = {
@@ -47,7 +50,8 @@ def test_each_algorithm_trains_end_to_end(algorithm: str, short: Scenario, tmp_p
     assert [int(r["episode"]) for r in metrics] == list(range(1, 9))
     assert int(metrics[-1]["env_steps"]) == 8 * 40
     assert 0.0 <= float(metrics[-1]["collection_rate"]) <= 1.0
-    assert len(rows(tmp_path / "eval.csv")) == 2
+    evals = rows(tmp_path / "eval.csv")
+    assert len(evals) == 2 and all(0 <= int(r["jittered_completed"]) <= 8 for r in evals)
     assert (tmp_path / "learning_curve.png").stat().st_size > 1000
     payload = read_checkpoint(tmp_path / "last.pt")
     assert payload["algorithm"] == algorithm
@@ -76,6 +80,38 @@ def test_resume_continues_the_run(short: Scenario, tmp_path: Path) -> None:
           resume=True, show_progress=False)
     assert [int(r["episode"]) for r in rows(tmp_path / "metrics.csv")] == list(range(1, 13))
     assert read_checkpoint(tmp_path / "last.pt")["learner"]["updates"] > updates
+
+
+def test_a_run_begun_before_the_jittered_column_resumes_with_it(short: Scenario, tmp_path: Path) -> None:
+    config = make_config("cpu", algorithm="masac", **TINY)
+    train(short, config, tmp_path, device="cpu", show_progress=False)
+    # eval.csv as a run of the previous version wrote it, and its best key of two figures.
+    old = [{k: v for k, v in r.items() if k != "jittered_completed"} for r in rows(tmp_path / "eval.csv")]
+    with (tmp_path / "eval.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(old[0]))
+        writer.writeheader()
+        writer.writerows(old)
+    payload = torch.load(tmp_path / "last.pt", weights_only=False)
+    payload["progress"]["counters"]["best_key"] = [1.0, -30.0]
+    torch.save(payload, tmp_path / "last.pt")
+    result = train(short, replace(config, episodes=12), tmp_path, device="cpu", resume=True, show_progress=False)
+    evals = rows(tmp_path / "eval.csv")
+    assert [r["jittered_completed"] for r in evals[:2]] == ["", ""] and evals[2]["jittered_completed"] != ""
+    assert len(result.progress.best_key) == 3
+
+
+def test_eval_key_counts_jittered_starts_up_to_half() -> None:
+    def result(*steps: int | None) -> EvalResult:
+        return EvalResult("s", "p", [EpisodeResult(1.0 if s else 0.9, s, s or 40, [0.0], [0], 0.0) for s in steps])
+
+    brittle, sound, sounder = result(None, None, None, 30), result(None, None, 33, 30), result(39, 38, 33, 30)
+    # A faster fixed start does not beat completing half the jittered ones ...
+    assert eval_key(result(25), brittle) < eval_key(result(29), sound)
+    # ... but past half of them the fixed start's steps decide.
+    assert eval_key(result(29), sound) > eval_key(result(31), sounder)
+    assert eval_key(result(29), sounder) == eval_key(result(29), sound)
+    # Full collection from the fixed start still comes first, and no jittered starts count 0.
+    assert eval_key(result(None), sounder) < eval_key(result(35), brittle) and eval_key(result(35))[1] == 0.0
 
 
 def test_cli_train_then_eval(short_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
