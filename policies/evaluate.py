@@ -40,6 +40,11 @@ class EvalResult:
         return float(np.mean([e.collection_rate for e in self.episodes]))
 
     @property
+    def completed(self) -> int:
+        """How many episodes collected everything."""
+        return sum(e.completion_steps is not None for e in self.episodes)
+
+    @property
     def completion_steps(self) -> int | None:
         """The worst episode's completion step when every episode completed, else None."""
         completed = [e.completion_steps for e in self.episodes if e.completion_steps is not None]

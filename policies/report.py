@@ -26,7 +26,9 @@ The files, all under RESULTS (default `results/`):
 - `shipped.csv` (`--refresh-shipped`): one row per scenario: the checkpoint `--policy default`
   resolves to and its sha256, or the error it refuses with (`outcome`); the evaluation
   (`policies.evaluate.evaluate`, one deterministic episode, seed 0: completion_steps, empty
-  when not completed, collection_rate, energy_kj as above, safety_events); the sidecar's record
+  when not completed, collection_rate, energy_kj as above, safety_events); jittered_completed
+  of jittered_starts: how many starts jittered as the cpu presets' evaluations jitter them
+  (`JITTERED_STARTS`, seed 0; `agrifleet eval … --episodes 8 --jitter 5`) it completes; the sidecar's record
   (algorithm, preset, seed, trained_dynamics, first 100 %, best, episodes, wall time).
 - `NAME/runs.csv`, `runs.md`, `learning_curves.png`: `agrifleet sweep --results`, or
   `--runs RUN_DIR... --results DIR` for plain `agrifleet train` folders (those with a
@@ -49,7 +51,7 @@ from pathlib import Path
 from typing import Any
 
 from policies.checkpoint import read_checkpoint, recorded_dynamics
-from policies.config import config_from_dict, make_config
+from policies.config import CPU_PRESET, config_from_dict, make_config
 from policies.sweep import RunFolder, _spread, markdown_table, read_summary, variant_name, write_results
 from sim.scenario import Scenario, load_scenario
 
@@ -75,8 +77,11 @@ PAPER_TABLE4: dict[str, dict[str, int | None]] = {
 
 PLANNER_FIELDS = ["scenario", "planner_steps", "lower_bound_steps", "collection_rate", "energy_kj"]
 SHIPPED_FIELDS = ["scenario", "checkpoint", "sha256", "outcome", "eval_dynamics", "completion_steps", "collection_rate",
-                  "energy_kj", "safety_events", "algorithm", "preset", "seed", "trained_dynamics", "first_100_episode",
+                  "energy_kj", "safety_events", "jittered_completed", "jittered_starts", "algorithm", "preset", "seed", "trained_dynamics", "first_100_episode",
                   "first_100_wall_s", "first_100_steps", "best_episode", "best_wall_s", "episodes_trained", "wall_s_total"]
+JITTERED_STARTS = (CPU_PRESET["eval_jitter_starts"], CPU_PRESET["start_jitter_m"])
+"""How many starts, jittered by how many metres, a shipped checkpoint is also flown from: the
+ones every evaluation of the cpu presets' training flies."""
 NOT_VARIANT = ("seed", "threads", "log_every_updates")
 """Config fields that do not make a plain run another variant (the seed is a run of it; the
 other two change speed and logging, not what is learned)."""
@@ -173,11 +178,13 @@ def shipped_row(scenario: Scenario) -> dict[str, Any]:
     if policy is None:
         return row
     result = evaluate(scenario, policy, episodes=1, seed=0)
+    starts, jitter_m = JITTERED_STARTS
+    jittered = evaluate(scenario, policy, episodes=starts, seed=0, start_jitter_m=jitter_m)
     return row | {
         "checkpoint": policy.source_path.stem, "sha256": policy.sha256,
         "completion_steps": "" if result.completion_steps is None else result.completion_steps,
         "collection_rate": round(result.collection_rate, 6), "energy_kj": _team_energy_kj(result.energy_kj),
-        "safety_events": result.safety_events,
+        "safety_events": result.safety_events, "jittered_completed": jittered.completed, "jittered_starts": starts,
     } | _sidecar_fields(policy.source_path)
 
 
@@ -343,6 +350,11 @@ def _versus(row: dict[str, str], planner: dict[str, str] | None) -> str:
     return "met (ties)" if diff == 0 else f"missed ({diff} more steps)"
 
 
+def _of(completed: str, starts: str) -> str:
+    """'5 of 8', or n/t for a row recorded before shipped.csv had the column."""
+    return f"{completed} of {starts}" if completed != "" and starts != "" else NOT_TRAINED
+
+
 def _first_clause(error: str) -> str:
     """An error up to its first bracket or semicolon (shipped.csv keeps it whole)."""
     return re.split(r" \(|; ", error, maxsplit=1)[0]
@@ -358,21 +370,22 @@ def shipped_table(shipped: list[dict[str, str]] | None, planner: list[dict[str, 
         return f"{NOT_TRAINED}: no `results/shipped.csv` yet; `python -m policies.report --refresh-shipped` makes it.\n"
     plans = {row["scenario"]: row for row in planner or []}
     lines = [
-        "| scenario | `--policy default` | trained with | completion steps | collection | energy Σ UAVs | planner | lower bound | vs planner |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| scenario | `--policy default` | trained with | completion steps | collection | energy Σ UAVs | planner | lower bound "
+        f"| vs planner | completes from {JITTERED_STARTS[0]} starts ±{JITTERED_STARTS[1]:g} m |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in shipped:
         plan = plans.get(row["scenario"])
         bound = [_steps(plan["planner_steps"]), plan["lower_bound_steps"]] if plan else [NOT_TRAINED, NOT_TRAINED]
         if row["outcome"] != FLOWN:
             lines.append(_line([row["scenario"], f"refused, nothing flown: {_first_clause(row['outcome'])}", NOT_TRAINED, NOT_TRAINED,
-                                NOT_TRAINED, NOT_TRAINED, *bound, NOT_TRAINED]))
+                                NOT_TRAINED, NOT_TRAINED, *bound, NOT_TRAINED, NOT_TRAINED]))
             continue
         planner_energy = f" ({float(plan['energy_kj']):.2f} kJ)" if plan else ""
         lines.append(_line([
             row["scenario"], f"`{row['checkpoint']}`", _trained_with(row), _steps(row["completion_steps"]),
             _percent(row["collection_rate"]), f"{float(row['energy_kj']):.2f} kJ", bound[0] + planner_energy, bound[1],
-            _versus(row, plan),
+            _versus(row, plan), _of(row.get("jittered_completed", ""), row.get("jittered_starts", "")),
         ]))
     lines += ["", "| checkpoint | first 100 % (episode, wall time, steps) | best evaluation (episode, wall time) "
               "| episodes trained | wall time | sha256 |", "|---|---|---|---|---|---|"]

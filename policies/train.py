@@ -108,13 +108,6 @@ class Progress:
     last_eval: dict[str, Any] | None = None
 
 
-def jittered_completed(result: EvalResult | None) -> int:
-    """How many of the jittered evaluation starts collected everything (0 without any)."""
-    if result is None:
-        return 0
-    return sum(e.completion_steps is not None for e in result.episodes)
-
-
 def eval_key(result: EvalResult, jittered: EvalResult | None = None) -> list[float]:
     """Ordering of evaluations: higher collection from the fixed start first; then jittered
     starts completed, counted up to half of them; then fewer completion steps.
@@ -123,8 +116,8 @@ def eval_key(result: EvalResult, jittered: EvalResult | None = None) -> list[flo
     its fixed-start figure, but beyond half of them the fixed start's steps (Table 4's metric)
     decide, so robustness does not buy a slower checkpoint."""
     steps = result.completion_steps
-    enough = math.ceil(len(jittered.episodes) / 2) if jittered is not None else 0
-    return [round(result.collection_rate, 6), float(min(jittered_completed(jittered), enough)),
+    completed, enough = (jittered.completed, math.ceil(len(jittered.episodes) / 2)) if jittered is not None else (0, 0)
+    return [round(result.collection_rate, 6), float(min(completed, enough)),
             -float(steps) if steps is not None else -math.inf]
 
 
@@ -307,7 +300,7 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
             "collection_rate": round(result.collection_rate, 6),
             "completion_steps": result.completion_steps if result.completion_steps is not None else "",
             "reward": round(float(result.to_json()["reward"]), 3),
-            "jittered_completed": jittered_completed(jittered) if jittered is not None else "",
+            "jittered_completed": jittered.completed if jittered is not None else "",
         }
         evals.write(record)
         progress.last_eval = record

@@ -63,7 +63,7 @@ def synthetic(tmp_path: Path) -> Path:
     write_csv(results / "shipped.csv", SHIPPED_FIELDS, [
         {"scenario": "benchmark-10mb", "checkpoint": "matrs-benchmark-10mb", "sha256": "c527c078cda1e3db", "outcome": "flown",
          "eval_dynamics": "ideal", "completion_steps": 200, "collection_rate": 1.0, "energy_kj": 7.5, "safety_events": 0,
-         "algorithm": "matrs", "preset": "cpu-demos", "seed": 0, "trained_dynamics": "ideal", "first_100_episode": 16,
+         "jittered_completed": 7, "jittered_starts": 8, "algorithm": "matrs", "preset": "cpu-demos", "seed": 0, "trained_dynamics": "ideal", "first_100_episode": 16,
          "first_100_wall_s": 18.64, "first_100_steps": 202, "best_episode": 369, "best_wall_s": 383.93,
          "episodes_trained": 600, "wall_s_total": 555.8},
         {"scenario": "medium", "outcome": "no shipped MATRS checkpoint for scenario 'medium'", "eval_dynamics": "ideal"},
@@ -116,9 +116,9 @@ def test_ablation_joins_both_halves_into_one_table(synthetic: Path) -> None:
 def test_shipped_table_sets_the_policy_beside_the_planner_and_says_where_default_refuses(synthetic: Path) -> None:
     rows = table_lines(blocks(synthetic)["shipped"])
     assert rows["benchmark-10mb"] == ("| benchmark-10mb | `matrs-benchmark-10mb` | MATRS cpu-demos, seed 0, ideal dynamics | 200 "
-                                      "| 100.0 % | 7.50 kJ | 196 (7.55 kJ) | 172 | missed (4 more steps) |")
+                                      "| 100.0 % | 7.50 kJ | 196 (7.55 kJ) | 172 | missed (4 more steps) | 7 of 8 |")
     assert rows["medium"] == ("| medium | refused, nothing flown: no shipped MATRS checkpoint for scenario 'medium' "
-                              "| n/t | n/t | n/t | n/t | – | 297 | n/t |")
+                              "| n/t | n/t | n/t | n/t | – | 297 | n/t | n/t |")
     assert rows["`matrs-benchmark-10mb`"] == "| `matrs-benchmark-10mb` | 16, 19 s, 202 steps | 369, 384 s | 600 | 556 s | `c527c078cda1` |"
 
 
