@@ -200,6 +200,26 @@ def make_config(preset: str, **overrides: Any) -> TrainConfig:
     return config
 
 
+FIELD_KINDS: dict[str, str] = {f.name: str(f.type) for f in fields(TrainConfig)}
+"""Every TrainConfig field's type as written ('int', 'float', 'str', 'bool')."""
+
+
+def field_value(key: str, value: Any) -> Any:
+    """`value` as TrainConfig field `key` (an int is a float where one is wanted); raises
+    ValueError naming the field and what it expected (a sweep config or `--set` gives the place)."""
+    if key not in FIELD_KINDS:
+        raise ValueError(f"{key}: not a TrainConfig field")
+    kind = FIELD_KINDS[key]
+    if kind == "float" and isinstance(value, int | float) and not isinstance(value, bool):
+        return float(value)
+    if kind == "int" and isinstance(value, int) and not isinstance(value, bool):
+        return value
+    if kind == "str" and isinstance(value, str) or kind == "bool" and isinstance(value, bool):
+        return value
+    expected = {"float": "a number", "int": "an integer", "str": "a string", "bool": "true or false"}[kind]
+    raise ValueError(f"{key}: expected {expected}, got {value!r}")
+
+
 def config_from_dict(values: dict[str, Any]) -> TrainConfig:
     """The config a checkpoint recorded; keys this version no longer knows are dropped."""
     known = {f.name for f in fields(TrainConfig)}

@@ -56,15 +56,17 @@ import statistics
 import sys
 import time
 import tomllib
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, TextIO
 
 from policies.config import (
     ALGORITHMS,
+    FIELD_KINDS,
     PRESETS,
     TrainConfig,
     config_from_dict,
+    field_value,
     make_config,
 )
 
@@ -120,16 +122,12 @@ class Sweep:
     runs: tuple[RunSpec, ...]
 
 
-def _field_value(where: str, key: str, value: Any, kind: str) -> Any:
-    """`value` as TrainConfig field `key` of type `kind` ('int', 'float', 'str', 'bool'), or an error."""
-    if kind == "float" and isinstance(value, int | float) and not isinstance(value, bool):
-        return float(value)
-    if kind == "int" and isinstance(value, int) and not isinstance(value, bool):
-        return value
-    if kind == "str" and isinstance(value, str) or kind == "bool" and isinstance(value, bool):
-        return value
-    expected = {"float": "a number", "int": "an integer", "str": "a string", "bool": "true or false"}[kind]
-    raise SweepConfigError(f"{where}: {key}: expected {expected}, got {value!r}")
+def _field_value(where: str, key: str, value: Any) -> Any:
+    """`value` as the TrainConfig field that `key` ('grid.seed', 'train.actor_lr') names, or an error."""
+    try:
+        return field_value(key.split(".")[-1], value)
+    except ValueError as exc:
+        raise SweepConfigError(f"{where}: {key.rsplit('.', 1)[0]}.{exc}") from None
 
 
 def _axis(where: str, grid: dict[str, Any], key: str, default: list[Any] | None) -> list[Any]:
@@ -191,16 +189,15 @@ def load_sweep(path: str | Path, out: str | Path | None = None) -> Sweep:
     if not isinstance(out_value, str) or not out_value:
         raise SweepConfigError(f"{where}: sweep.out: expected a folder name, got {out_value!r}")
 
-    kinds = {f.name: str(f.type) for f in fields(TrainConfig)}
     if "grid" not in doc:
         raise SweepConfigError(f"{where}: grid: missing table [grid] (at least grid.algorithm and grid.scenario)")
     grid = doc["grid"]
     fixed = doc.get("train", {})
     for key in grid:
-        if key not in FIXED_AXES and key not in kinds:
+        if key not in FIXED_AXES and key not in FIELD_KINDS:
             raise SweepConfigError(f"{where}: grid.{key}: not a TrainConfig field nor one of {', '.join(FIXED_AXES)}")
     for key in fixed:
-        if key in FIXED_AXES or key not in kinds:
+        if key in FIXED_AXES or key not in FIELD_KINDS:
             raise SweepConfigError(f"{where}: train.{key}: not a TrainConfig field that [train] may set "
                                    f"({', '.join(FIXED_AXES)} belong in [grid])")
         if key in grid:
@@ -213,11 +210,11 @@ def load_sweep(path: str | Path, out: str | Path | None = None) -> Sweep:
     for value in presets:
         if value not in PRESETS:
             raise SweepConfigError(f"{where}: grid.preset: unknown preset {value!r}; expected one of {', '.join(PRESETS)}")
-    seeds = [_field_value(where, "grid.seed", v, "int") for v in _axis(where, grid, "seed", [0])]
+    seeds = [_field_value(where, "grid.seed", v) for v in _axis(where, grid, "seed", [0])]
     scenarios = _scenarios(where, path.parent, _axis(where, grid, "scenario", None))
-    extra = {key: [_field_value(where, f"grid.{key}", v, kinds[key]) for v in _axis(where, grid, key, None)]
+    extra = {key: [_field_value(where, f"grid.{key}", v) for v in _axis(where, grid, key, None)]
              for key in grid if key not in FIXED_AXES}
-    overrides = {key: _field_value(where, f"train.{key}", value, kinds[key]) for key, value in fixed.items()}
+    overrides = {key: _field_value(where, f"train.{key}", value) for key, value in fixed.items()}
 
     runs = []
     for algorithm, scenario, preset, *options, seed in itertools.product(algorithms, scenarios, presets, *extra.values(), seeds):

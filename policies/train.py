@@ -459,6 +459,39 @@ def dynamics_spread_option(spread: float | None, scenario: Scenario) -> float | 
     return spread
 
 
+OWN_OPTIONS = {"algorithm": "--algo", "preset": "--preset", "seed": "--seed", "episodes": "--episodes",
+               "init_checkpoint": "--init", "stop_after_solved_episodes": "--stop-after-solved", "threads": "--threads",
+               "dynamics_spread": "--dynamics-spread"}
+"""TrainConfig fields `agrifleet train` sets with an option of their own, not with --set."""
+
+
+def config_settings(settings: list[str]) -> dict[str, Any]:
+    """`--set FIELD=VALUE ...` as TrainConfig overrides, each VALUE read as a TOML value;
+    raises ArgumentTypeError naming the setting that is wrong."""
+    import tomllib
+
+    from policies.config import field_value
+
+    overrides: dict[str, Any] = {}
+    for setting in settings:
+        key, equals, text = setting.partition("=")
+        key = key.strip()
+        if not equals or not key:
+            raise argparse.ArgumentTypeError(f"--set {setting!r}: expected FIELD=VALUE, e.g. actor_lr=3e-5")
+        if key in OWN_OPTIONS:
+            raise argparse.ArgumentTypeError(f"--set {key}: has its own option, {OWN_OPTIONS[key]}")
+        try:
+            value = tomllib.loads(f"value = {text.strip()}")["value"]
+        except tomllib.TOMLDecodeError:
+            raise argparse.ArgumentTypeError(f"--set {setting!r}: {text!r} is not a TOML value "
+                                             "(a number, true or false, or a \"quoted\" string)") from None
+        try:
+            overrides[key] = field_value(key, value)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(f"--set {exc}") from None
+    return overrides
+
+
 def cli_main(args: argparse.Namespace) -> int:
     """`agrifleet train SCENARIO --algo A [--preset paper|cpu] [--seed S] [--episodes M] [--out DIR] [--resume DIR]
     [--dynamics px4|ardupilot|FILE] [--dynamics-spread FRACTION]`.
@@ -473,6 +506,9 @@ def cli_main(args: argparse.Namespace) -> int:
     spread = dynamics_spread_option(getattr(args, "dynamics_spread", None), scenario)
     if args.resume and getattr(args, "init", None) is not None:
         raise argparse.ArgumentTypeError("--init with --resume: a resumed run continues from its own last.pt")
+    settings = config_settings(getattr(args, "settings", []))
+    if args.resume and settings:
+        raise argparse.ArgumentTypeError("--set with --resume: a resumed run keeps the config it was started with")
     if args.resume:
         out = Path(args.resume)
         payload = read_checkpoint(out / "last.pt")
@@ -491,7 +527,7 @@ def cli_main(args: argparse.Namespace) -> int:
             config = replace(config, episodes=args.episodes)
         resume = True
     else:
-        overrides = {"algorithm": args.algo, "seed": args.seed, "episodes": args.episodes}
+        overrides = {**settings, "algorithm": args.algo, "seed": args.seed, "episodes": args.episodes}
         if args.stop_after_solved is not None:
             overrides["stop_after_solved_episodes"] = args.stop_after_solved
         if args.threads is not None:
@@ -502,7 +538,10 @@ def cli_main(args: argparse.Namespace) -> int:
             # The actors are already what cloning would make them: the demonstrations (if the
             # preset has any) are their own flights, and the BC term anchors them there.
             overrides.update(init_checkpoint=str(checkpoint_file(init, "--init")), bc_pretrain_updates=0)
-        config = make_config(args.preset, **overrides)
+        try:
+            config = make_config(args.preset, **overrides)
+        except ValueError as exc:  # a --set value TrainConfig refuses, e.g. demo_fraction=1.5
+            raise argparse.ArgumentTypeError(str(exc)) from None
         # A randomised run gets its own default folder beside the nominal one (…-px4-spread0.3-cpu-s0).
         randomised = f"-spread{config.dynamics_spread:g}" if config.dynamics_spread > 0.0 else ""
         warm = f"-from-{Path(config.init_checkpoint).stem}" if config.init_checkpoint else ""

@@ -200,6 +200,9 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--stop-after-solved", type=cli_args.non_negative_int, default=None, metavar="EPISODES",
                        help="stop this many episodes after the first 100 %% deterministic evaluation")
     train.add_argument("--threads", type=cli_args.positive_int, default=None, help="torch CPU threads (default: the preset's; cpu 1, paper min(cores, 4))")
+    train.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", dest="settings",
+                       help="any other TrainConfig field over the preset's, VALUE as in TOML (e.g. --set actor_lr=3e-5 "
+                            "--set critic_warmup_updates=8000); `pydoc policies.config.TrainConfig` lists them")
     _add_dynamics_option(train)
     train.add_argument("--dynamics-spread", type=float, default=None, metavar="FRACTION",
                        help="randomise every training episode's vehicle around --dynamics: s = ±s on dead time and "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import re
 from dataclasses import replace
 from pathlib import Path
 
@@ -130,6 +131,35 @@ def test_cli_errors_are_messages(short_path: Path, tmp_path: Path, capsys: pytes
     assert "error:" in capsys.readouterr().err
     assert agrifleet(["train", str(short_path), "--resume", str(tmp_path)]) == 2
     assert "no such checkpoint" in capsys.readouterr().err
+    assert agrifleet(["train", str(short_path), "--resume", str(tmp_path), "--set", "actor_lr=1e-4"]) == 2
+    assert "--set with --resume: a resumed run keeps the config it was started with" in capsys.readouterr().err
+
+
+def test_cli_set_overrides_any_config_field(short_path: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "run"
+    assert agrifleet(["train", str(short_path), "--algo", "masac", "--preset", "cpu", "--episodes", "4", "--out", str(out),
+                      "--device", "cpu", "--set", "actor_lr=3e-5", "--set", "critic_warmup_updates=8",
+                      "--set", "critic_layer_norm=true", "--set", "eval_jitter_starts=2"]) == 0
+    config = read_checkpoint(out / "last.pt")["config"]
+    assert (config["actor_lr"], config["critic_warmup_updates"], config["critic_layer_norm"]) == (3e-5, 8, True)
+    assert int(rows(out / "eval.csv")[0]["jittered_completed"]) <= 2
+    capsys.readouterr()
+
+
+@pytest.mark.parametrize(("setting", "message"), [
+    ("actor_lr", "--set 'actor_lr': expected FIELD=VALUE"),
+    ("actor_lrr=1e-4", "--set actor_lrr: not a TrainConfig field"),
+    ("critic_warmup_updates=1.5", "--set critic_warmup_updates: expected an integer, got 1.5"),
+    ("demo_fraction=1.5", r"demo_fraction must be in \[0, 1\], got 1.5"),
+    ("seed=3", "--set seed: has its own option, --seed"),
+    ("preset=cpu-demos", "--set preset: has its own option, --preset"),
+    ("actor_lr=fast", "--set 'actor_lr=fast': 'fast' is not a TOML value"),
+])
+def test_cli_set_names_what_is_wrong(setting: str, message: str, short_path: Path, tmp_path: Path,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    assert agrifleet(["train", str(short_path), "--preset", "cpu", "--out", str(tmp_path / "run"), "--set", setting]) == 2
+    assert re.search(message, capsys.readouterr().err)
+    assert not (tmp_path / "run").exists()
 
 
 
