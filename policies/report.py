@@ -21,7 +21,8 @@ explains them and stays typed):
 The files, all under RESULTS (default `results/`):
 
 - `planner.csv` (`--refresh-planner`): scenario, planner_steps, lower_bound_steps,
-  collection_rate, energy_kj — `agrifleet plan`'s measured episode (seed 0); planner_steps is
+  collection_rate, energy_kj, jittered_completed — `agrifleet plan`'s measured episode (seed
+  0) and how many of the jittered starts below the planner completes; planner_steps is
   empty where it did not complete; energy_kj is the team's Σ_k E_k (Eq. 4), kJ.
 - `shipped.csv` (`--refresh-shipped`): one row per scenario: the checkpoint `--policy default`
   resolves to and its sha256, or the error it refuses with (`outcome`); the evaluation
@@ -48,12 +49,16 @@ import sys
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from policies.checkpoint import read_checkpoint, recorded_dynamics
 from policies.config import CPU_PRESET, config_from_dict, make_config
 from policies.sweep import RunFolder, _spread, markdown_table, read_summary, variant_name, write_results
 from sim.scenario import Scenario, load_scenario
+
+if TYPE_CHECKING:
+    from policies.base import Policy
+    from policies.evaluate import EvalResult
 
 BLOCKS = ("table4", "ablation", "shipped")
 ABLATION = ("ablation-10mb", "ablation-30mb")
@@ -75,7 +80,7 @@ PAPER_TABLE4: dict[str, dict[str, int | None]] = {
               "medium": 709, "large": 746},
 }
 
-PLANNER_FIELDS = ["scenario", "planner_steps", "lower_bound_steps", "collection_rate", "energy_kj"]
+PLANNER_FIELDS = ["scenario", "planner_steps", "lower_bound_steps", "collection_rate", "energy_kj", "jittered_completed"]
 SHIPPED_FIELDS = ["scenario", "checkpoint", "sha256", "outcome", "eval_dynamics", "completion_steps", "collection_rate",
                   "energy_kj", "safety_events", "jittered_completed", "jittered_starts", "algorithm", "preset", "seed", "trained_dynamics", "first_100_episode",
                   "first_100_wall_s", "first_100_steps", "best_episode", "best_wall_s", "episodes_trained", "wall_s_total"]
@@ -130,7 +135,7 @@ def _team_energy_kj(per_uav_kj: Sequence[float]) -> float:
 
 def planner_row(scenario: Scenario) -> dict[str, Any]:
     """What `agrifleet plan SCENARIO --json` measures (`run_planner`, seed 0), as a planner.csv row."""
-    from policies.planner.policy import run_planner
+    from policies.planner.policy import PlannerPolicy, run_planner
 
     result = run_planner(scenario, seed=0)
     return {
@@ -139,7 +144,16 @@ def planner_row(scenario: Scenario) -> dict[str, Any]:
         "lower_bound_steps": result.lower_bound_steps,
         "collection_rate": round(result.collection_rate, 6),
         "energy_kj": _team_energy_kj([e / 1e3 for e in result.energy_j]),
+        "jittered_completed": _jittered(scenario, PlannerPolicy(scenario)).completed,
     }
+
+
+def _jittered(scenario: Scenario, policy: Policy) -> EvalResult:
+    """`policy` flown from the `JITTERED_STARTS` (seed 0), as `agrifleet eval … --episodes 8 --jitter 5` flies it."""
+    from policies.evaluate import evaluate
+
+    starts, jitter_m = JITTERED_STARTS
+    return evaluate(scenario, policy, episodes=starts, seed=0, start_jitter_m=jitter_m)
 
 
 def _sidecar_fields(checkpoint: Path) -> dict[str, Any]:
@@ -178,13 +192,12 @@ def shipped_row(scenario: Scenario) -> dict[str, Any]:
     if policy is None:
         return row
     result = evaluate(scenario, policy, episodes=1, seed=0)
-    starts, jitter_m = JITTERED_STARTS
-    jittered = evaluate(scenario, policy, episodes=starts, seed=0, start_jitter_m=jitter_m)
+    jittered = _jittered(scenario, policy)
     return row | {
         "checkpoint": policy.source_path.stem, "sha256": policy.sha256,
         "completion_steps": "" if result.completion_steps is None else result.completion_steps,
         "collection_rate": round(result.collection_rate, 6), "energy_kj": _team_energy_kj(result.energy_kj),
-        "safety_events": result.safety_events, "jittered_completed": jittered.completed, "jittered_starts": starts,
+        "safety_events": result.safety_events, "jittered_completed": jittered.completed, "jittered_starts": len(jittered.episodes),
     } | _sidecar_fields(policy.source_path)
 
 
@@ -346,13 +359,18 @@ def _versus(row: dict[str, str], planner: dict[str, str] | None) -> str:
         return "missed (not completed)"
     diff = int(row["completion_steps"]) - int(planner["planner_steps"])
     if diff < 0:
-        return f"met ({-diff} fewer steps)"
-    return "met (ties)" if diff == 0 else f"missed ({diff} more steps)"
+        return f"met ({-diff} fewer step{'s' if diff < -1 else ''})"
+    return "met (ties)" if diff == 0 else f"missed ({diff} more step{'s' if diff > 1 else ''})"
 
 
-def _of(completed: str, starts: str) -> str:
-    """'5 of 8', or n/t for a row recorded before shipped.csv had the column."""
-    return f"{completed} of {starts}" if completed != "" and starts != "" else NOT_TRAINED
+def _of(row: dict[str, str], planner: dict[str, str] | None) -> str:
+    """'5 of 8 (8)': the jittered starts the checkpoint completes, the planner's beside them;
+    n/t for a row recorded before the files had the columns."""
+    completed, starts = row.get("jittered_completed", ""), row.get("jittered_starts", "")
+    if completed == "" or starts == "":
+        return NOT_TRAINED
+    theirs = (planner or {}).get("jittered_completed", "")
+    return f"{completed} of {starts}" + (f" ({theirs})" if theirs != "" else "")
 
 
 def _first_clause(error: str) -> str:
@@ -371,7 +389,7 @@ def shipped_table(shipped: list[dict[str, str]] | None, planner: list[dict[str, 
     plans = {row["scenario"]: row for row in planner or []}
     lines = [
         "| scenario | `--policy default` | trained with | completion steps | collection | energy Σ UAVs | planner | lower bound "
-        f"| vs planner | completes from {JITTERED_STARTS[0]} starts ±{JITTERED_STARTS[1]:g} m |",
+        f"| vs planner | completes from {JITTERED_STARTS[0]} starts ±{JITTERED_STARTS[1]:g} m (planner) |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in shipped:
@@ -385,7 +403,7 @@ def shipped_table(shipped: list[dict[str, str]] | None, planner: list[dict[str, 
         lines.append(_line([
             row["scenario"], f"`{row['checkpoint']}`", _trained_with(row), _steps(row["completion_steps"]),
             _percent(row["collection_rate"]), f"{float(row['energy_kj']):.2f} kJ", bound[0] + planner_energy, bound[1],
-            _versus(row, plan), _of(row.get("jittered_completed", ""), row.get("jittered_starts", "")),
+            _versus(row, plan), _of(row, plan),
         ]))
     lines += ["", "| checkpoint | first 100 % (episode, wall time, steps) | best evaluation (episode, wall time) "
               "| episodes trained | wall time | sha256 |", "|---|---|---|---|---|---|"]

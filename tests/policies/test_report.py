@@ -57,7 +57,8 @@ def synthetic(tmp_path: Path) -> Path:
         run_row("matrs cpu-demos", "benchmark-40mb", 0, 301, 1.0, finished=False),
     ])
     write_csv(results / "planner.csv", PLANNER_FIELDS, [
-        {"scenario": "benchmark-10mb", "planner_steps": 196, "lower_bound_steps": 172, "collection_rate": 1.0, "energy_kj": 7.554},
+        {"scenario": "benchmark-10mb", "planner_steps": 196, "lower_bound_steps": 172, "collection_rate": 1.0, "energy_kj": 7.554,
+         "jittered_completed": 8},
         {"scenario": "medium", "planner_steps": "", "lower_bound_steps": 297, "collection_rate": 0.98, "energy_kj": 12.5},
     ])
     write_csv(results / "shipped.csv", SHIPPED_FIELDS, [
@@ -116,7 +117,7 @@ def test_ablation_joins_both_halves_into_one_table(synthetic: Path) -> None:
 def test_shipped_table_sets_the_policy_beside_the_planner_and_says_where_default_refuses(synthetic: Path) -> None:
     rows = table_lines(blocks(synthetic)["shipped"])
     assert rows["benchmark-10mb"] == ("| benchmark-10mb | `matrs-benchmark-10mb` | MATRS cpu-demos, seed 0, ideal dynamics | 200 "
-                                      "| 100.0 % | 7.50 kJ | 196 (7.55 kJ) | 172 | missed (4 more steps) | 7 of 8 |")
+                                      "| 100.0 % | 7.50 kJ | 196 (7.55 kJ) | 172 | missed (4 more steps) | 7 of 8 (8) |")
     assert rows["medium"] == ("| medium | refused, nothing flown: no shipped MATRS checkpoint for scenario 'medium' "
                               "| n/t | n/t | n/t | n/t | – | 297 | n/t | n/t |")
     assert rows["`matrs-benchmark-10mb`"] == "| `matrs-benchmark-10mb` | 16, 19 s, 202 steps | 369, 384 s | 600 | 556 s | `c527c078cda1` |"
