@@ -18,6 +18,7 @@ from policies.report import (
     blocks,
     main,
     plain_run,
+    planner_row,
     read_csv,
     read_runs,
     replace_blocks,
@@ -193,6 +194,7 @@ def test_committed_planner_rows_are_what_the_planner_measures() -> None:
     assert int(row["lower_bound_steps"]) == result.lower_bound_steps
     assert float(row["collection_rate"]) == pytest.approx(result.collection_rate, abs=1e-6)
     assert float(row["energy_kj"]) == pytest.approx(sum(result.energy_j) / 1e3, abs=1e-3)
+    assert int(row["jittered_completed"]) == planner_row(load_scenario(REPO_ROOT / "scenarios" / "benchmark-10mb.toml"))["jittered_completed"]
 
 
 def test_a_sweep_run_not_started_yet_is_no_run_in_table4(tmp_path: Path) -> None:
