@@ -52,6 +52,9 @@ class TrainConfig:
     """Planner episodes (`policies.demonstrations`) in a demonstration buffer beside the online one (0 = none)."""
     demo_fraction: float = 0.5
     """Share of every mini-batch drawn from the demonstration buffer when there is one (RLPD's symmetric 0.5)."""
+    demo_action_noise: float = 0.0
+    """σ of Gaussian noise on the demonstrator's actions while the demonstrations are flown (DART;
+    `policies.demonstrations`): they then show the way back from a clone's own errors (0 = none)."""
     bc_pretrain_updates: int = 0
     """Behaviour-cloning steps of the actors on the demonstration buffer before the first env step (SAC only)."""
     bc_weight: float = 0.0
@@ -121,6 +124,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.dynamics_spread < 1.0:
             raise ValueError(f"dynamics_spread must be in [0, 1), got {self.dynamics_spread}")
+        if self.demo_action_noise < 0.0:
+            raise ValueError(f"demo_action_noise must be >= 0, got {self.demo_action_noise}")
         if not 0.0 <= self.demo_fraction <= 1.0:
             raise ValueError(f"demo_fraction must be in [0, 1], got {self.demo_fraction}")
         if self.eval_jitter_starts < 0:
@@ -166,24 +171,37 @@ CPU_PRESET: dict[str, Any] = {
     "threads": 1,
 }
 
+# cpu with the planner's flights as demonstrations (RLPD, BC pre-training and a decayed BC term).
+CPU_DEMOS_PRESET: dict[str, Any] = {
+    **CPU_PRESET,
+    "demo_episodes": 16,
+    "demo_fraction": 0.5,
+    "critic_layer_norm": True,
+    "warmup_steps": 0,
+    "learning_starts": 0,
+    "bc_pretrain_updates": 2000,
+    "bc_weight": 10.0,
+    "bc_decay_updates": 40000,
+    "critic_warmup_updates": 2000,
+    "initial_alpha": 0.05,
+    "target_entropy": -5.0,
+}
+
 PRESETS: dict[str, dict[str, Any]] = {
     # Table 3 exactly: one env, one update per env step, batch 256, lr 1e-4, widths 512,
     # d_model 512, 4 heads, 2 layers, buffer 10⁶, γ 0.99, τ 0.005, α₀ 1, 2000 episodes.
     "paper": {},
     "cpu": CPU_PRESET,
-    "cpu-demos": {
-        **CPU_PRESET,
-        "demo_episodes": 16,
-        "demo_fraction": 0.5,
-        "critic_layer_norm": True,
-        "warmup_steps": 0,
-        "learning_starts": 0,
-        "bc_pretrain_updates": 2000,
-        "bc_weight": 10.0,
-        "bc_decay_updates": 40000,
-        "critic_warmup_updates": 2000,
-        "initial_alpha": 0.05,
-        "target_entropy": -5.0,
+    "cpu-demos": CPU_DEMOS_PRESET,
+    # cpu-demos with demonstrations that show the way back (DART noise σ 0.3, four times as
+    # many episodes) and a clone trained five times as long: on `large` the clone alone then
+    # completes, where cpu-demos' clone of 16 noise-free episodes collects 25 % and the RL
+    # from it stalls below 90 %.
+    "cpu-dart": {
+        **CPU_DEMOS_PRESET,
+        "demo_episodes": 64,
+        "demo_action_noise": 0.3,
+        "bc_pretrain_updates": 10000,
     },
 }
 

@@ -22,6 +22,7 @@ from typing import NoReturn
 from fleet.cli import args as cli_args
 from fleet.cli import calibrate, entry_points, fly
 from fleet.cli.args import EXIT_BAD_INPUT, EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK
+from policies.config import PRESETS  # plain data, no torch
 
 Handler = Callable[[argparse.Namespace], int]
 
@@ -186,9 +187,10 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
     train.add_argument("--algo", choices=["matrs", "masac", "fatcritic", "maddpg", "matd3"], default="matrs",
                        help="learner: MATRS (Transformer critic, default), MASAC, FATCRITIC, MADDPG, MATD3")
-    train.add_argument("--preset", choices=["paper", "cpu", "cpu-demos"], default="paper",
+    train.add_argument("--preset", choices=list(PRESETS), default="paper",
                        help="paper = Table 3 exactly (default); cpu = small, converges on 2 cores; "
-                            "cpu-demos = cpu with the planner's demonstrations (RLPD, BC pre-training)")
+                            "cpu-demos = cpu with the planner's demonstrations (RLPD, BC pre-training); "
+                            "cpu-dart = cpu-demos with noisy demonstrations (DART) and a longer clone")
     train.add_argument("--seed", type=int, default=0, help="seed of networks, exploration and env (default 0)")
     train.add_argument("--episodes", type=cli_args.positive_int, default=None, help="training episodes (default: the preset's)")
     train.add_argument("--out", type=cli_args.output_dir, default=None, metavar="DIR", help="run folder (default runs/ALGO-SCENARIO-PRESET-sSEED)")

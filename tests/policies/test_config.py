@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 
 from policies.config import ALGORITHMS, TrainConfig, config_from_dict, make_config
@@ -57,3 +59,12 @@ def test_jittered_evaluation_starts_need_a_jitter() -> None:
         make_config("paper", eval_jitter_starts=4)
     with pytest.raises(ValueError, match="eval_jitter_starts must be >= 0, got -1"):
         make_config("cpu", eval_jitter_starts=-1)
+
+
+def test_cpu_dart_is_cpu_demos_with_noisy_demonstrations_and_a_longer_clone() -> None:
+    dart, demos = make_config("cpu-dart"), make_config("cpu-demos")
+    assert (dart.demo_action_noise, dart.demo_episodes, dart.bc_pretrain_updates) == (0.3, 64, 10000)
+    assert demos.demo_action_noise == 0.0
+    assert replace(dart, preset="cpu-demos", demo_action_noise=0.0, demo_episodes=16, bc_pretrain_updates=2000) == demos
+    with pytest.raises(ValueError, match="demo_action_noise must be >= 0, got -0.3"):
+        make_config("cpu-dart", demo_action_noise=-0.3)

@@ -44,6 +44,35 @@ def test_planner_demonstrations_replay_exactly_in_the_env(benchmark: Scenario) -
     assert float(demos.terminated[: len(demos)].sum()) >= 1.0
 
 
+def test_noisy_demonstrations_store_the_noisy_actions_the_env_applied(benchmark: Scenario) -> None:
+    """DART: the planner flies with noise on its actions; each row is what the env applied, so
+    stepping the env with the stored actions reproduces the stored o' and r."""
+    copies, seed = 2, 1
+    demos = demonstration_buffer(benchmark, episodes=2, num_envs=copies, seed=seed, start_jitter_m=5.0, action_noise=0.3)
+    again = demonstration_buffer(benchmark, episodes=2, num_envs=copies, seed=seed, start_jitter_m=5.0, action_noise=0.3)
+    assert torch.equal(demos.actions[: len(demos)], again.actions[: len(again)])
+    planner = PlannerPolicy(benchmark)
+    env = sim.make_env(benchmark, copies, start_jitter_m=5.0)
+    obs = env.reset(seed)
+    offsets = []
+    for step in range(len(demos) // copies):
+        rows = slice(step * copies, (step + 1) * copies)
+        assert torch.equal(demos.obs[rows], obs)
+        actions = demos.actions[rows]
+        assert float(actions.abs().max()) <= 1.0
+        offsets.append(actions - planner.act(obs, env.state.remaining_bits).clamp(-1.0, 1.0))
+        next_obs, reward, _terminated, _truncated, info = env.step(actions)
+        assert torch.equal(demos.next_obs[rows], torch.where(info["done"][:, None, None], info["final_obs"], next_obs))
+        assert torch.equal(demos.reward[rows], reward.sum(-1))
+        obs = next_obs
+    # The noise is there and about σ where the clip leaves it alone; a noisy planner still completes.
+    offsets_t = torch.cat(offsets).flatten()
+    assert 0.15 < float(offsets_t.std()) < 0.35 and abs(float(offsets_t.mean())) < 0.05
+    assert float(demos.terminated[: len(demos)].sum()) >= 1.0
+    with pytest.raises(ValueError, match="action_noise must be >= 0, got -0.1"):
+        demonstration_buffer(benchmark, episodes=1, action_noise=-0.1)
+
+
 def test_demonstrations_fill_a_given_buffer_after_what_it_holds(benchmark: Scenario) -> None:
     buffer = ReplayBuffer(2000, benchmark.num_uavs, benchmark.obs_dim)
     filler = torch.zeros(5, benchmark.num_uavs, benchmark.obs_dim)
