@@ -7,7 +7,8 @@ ended, while `terminated` (completion or energy) stops the bootstrap.
 
 With `demo_episodes` the planner's flights (`policies.demonstrations`) fill a second buffer
 and every mini-batch draws `demo_fraction` of its rows from it (RLPD); a SAC actor may first
-be behaviour-cloned on them for `bc_pretrain_updates` steps.
+be behaviour-cloned on them for `bc_pretrain_updates` steps (the clone is evaluated at episode 0),
+and with `demo_action_noise` they are flown with noise on the planner's actions (DART).
 
 With `dynamics_spread` s > 0 every training episode flies vehicles whose response parameters
 are drawn around the scenario's `[dynamics]` (`sim.env.BatchedEnv`), so one checkpoint copes

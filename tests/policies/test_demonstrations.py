@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 from pathlib import Path
 
 import pytest
@@ -115,6 +116,9 @@ def test_cpu_demos_preset_trains_end_to_end_and_starts_from_the_planner(algorith
     train(short, config, tmp_path, device="cpu", show_progress=False)
     payload = read_checkpoint(tmp_path / "last.pt")
     assert payload["learner"]["updates"] == 80 and payload["config"]["preset"] == "cpu-demos"
+    # The clone is evaluated before any RL: eval.csv starts at episode 0, then every 4 episodes.
+    with (tmp_path / "eval.csv").open() as f:
+        assert [int(row["episode"]) for row in csv.DictReader(f)] == [0, 4, 8]
     demos = demonstration_buffer(short, 1, num_envs=4)
     trained = SACLearner(algorithm, config, 3, short.obs_dim, torch.device("cpu"))
     torch.manual_seed(config.seed)
