@@ -87,9 +87,10 @@ SHIPPED_FIELDS = ["scenario", "checkpoint", "sha256", "outcome", "eval_dynamics"
 JITTERED_STARTS = (CPU_PRESET["eval_jitter_starts"], CPU_PRESET["start_jitter_m"])
 """How many starts, jittered by how many metres, a shipped checkpoint is also flown from: the
 ones every evaluation of the cpu presets' training flies."""
-NOT_VARIANT = ("seed", "threads", "log_every_updates")
-"""Config fields that do not make a plain run another variant (the seed is a run of it; the
-other two change speed and logging, not what is learned)."""
+NOT_VARIANT = ("seed", "episodes", "threads", "log_every_updates")
+"""Config fields that do not make a plain run another variant (the seed is a run of it; a run
+stopped early, or finished early with `--resume … --episodes N`, is the recipe trained less,
+its episodes in runs.csv; the other two change speed and logging, not what is learned)."""
 FLOWN = "flown"
 DASH = "–"
 NOT_TRAINED = "n/t"

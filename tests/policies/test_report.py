@@ -133,7 +133,8 @@ def test_plain_run_folders_are_collected_as_the_sweep_collects_its_runs(tmp_path
 
     preset = make_config("cpu-demos", algorithm="matrs", seed=0)
     folders = {"matrs-benchmark-30mb-cpu-demos-s0": summary(replace(preset, threads=1), 275, True),
-               "custom": summary(replace(preset, seed=1, stop_after_solved_episodes=100), None, False)}
+               # Trained for fewer episodes: the same recipe, so not a variant of its own for that.
+               "custom": summary(replace(preset, seed=1, episodes=400, stop_after_solved_episodes=100), None, False)}
     for name, content in folders.items():
         (tmp_path / "runs" / name).mkdir(parents=True)
         (tmp_path / "runs" / name / "summary.json").write_text(json.dumps(content))
