@@ -22,7 +22,7 @@ from policies.checkpoint import (
 )
 from policies.networks import DeterministicActors, GaussianActors
 from sim.dynamics import IDEAL, PRESETS
-from sim.scenario import Scenario, load_scenario, with_dynamics
+from sim.scenario import Scenario, load_scenario, parse_scenario, with_dynamics
 from tests.support.paths import REPO_ROOT
 
 ROOT = REPO_ROOT
@@ -77,9 +77,11 @@ def test_truncated_and_foreign_files_are_checkpoint_errors(benchmark: Scenario, 
 def test_unknown_spec_and_missing_default_list_what_is_shipped(benchmark: Scenario) -> None:
     with pytest.raises(CheckpointError, match="'no-such-policy': no such file"):
         load_policy("no-such-policy", benchmark)
-    medium_like = load_scenario(ROOT / "scenarios" / "large.toml")
-    with pytest.raises(CheckpointError, match="no shipped MATRS checkpoint for scenario 'large'.*shipped:"):
-        load_policy("default", medium_like)
+    # A layout of the user's own: the large field under another name, for which nothing is shipped.
+    text = (ROOT / "scenarios" / "large.toml").read_text().replace('name = "large"', 'name = "north-orchard"', 1)
+    orchard = parse_scenario(text, "north-orchard.toml")
+    with pytest.raises(CheckpointError, match="no shipped MATRS checkpoint for scenario 'north-orchard'.*shipped:.*matrs-large"):
+        load_policy("default", orchard)
 
 
 def test_export_drops_learner_state_and_identity_names_the_file(benchmark: Scenario, tmp_path: Path) -> None:
