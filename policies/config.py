@@ -240,5 +240,4 @@ def field_value(key: str, value: Any) -> Any:
 
 def config_from_dict(values: dict[str, Any]) -> TrainConfig:
     """The config a checkpoint recorded; keys this version no longer knows are dropped."""
-    known = {f.name for f in fields(TrainConfig)}
-    return TrainConfig(**{k: v for k, v in values.items() if k in known})
+    return TrainConfig(**{k: v for k, v in values.items() if k in FIELD_KINDS})

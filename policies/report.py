@@ -82,8 +82,9 @@ PAPER_TABLE4: dict[str, dict[str, int | None]] = {
 
 PLANNER_FIELDS = ["scenario", "planner_steps", "lower_bound_steps", "collection_rate", "energy_kj", "jittered_completed"]
 SHIPPED_FIELDS = ["scenario", "checkpoint", "sha256", "outcome", "eval_dynamics", "completion_steps", "collection_rate",
-                  "energy_kj", "safety_events", "jittered_completed", "jittered_starts", "algorithm", "preset", "seed", "trained_dynamics", "first_100_episode",
-                  "first_100_wall_s", "first_100_steps", "best_episode", "best_wall_s", "episodes_trained", "wall_s_total"]
+                  "energy_kj", "safety_events", "jittered_completed", "jittered_starts", "algorithm", "preset", "seed",
+                  "trained_dynamics", "first_100_episode", "first_100_wall_s", "first_100_steps", "best_episode",
+                  "best_wall_s", "episodes_trained", "wall_s_total"]
 JITTERED_STARTS = (CPU_PRESET["eval_jitter_starts"], CPU_PRESET["start_jitter_m"])
 """How many starts, jittered by how many metres, a shipped checkpoint is also flown from: the
 ones every evaluation of the cpu presets' training flies."""

@@ -256,15 +256,16 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
                        dynamics_spread=config.dynamics_spread)
     buffer = ReplayBuffer(config.buffer_size, scenario.num_uavs, scenario.obs_dim, device=dev)
     demos = None
+    cloned = False  # the actors behaviour-cloned before the first env step
     if config.demo_episodes > 0:
         # RLPD's offline half of every batch: the planner's flights (flown again on --resume, like 𝒟 refilled).
         # A fine-tuned run is demonstrated by the policy it starts from (policies.demonstrations).
         demos = demonstration_buffer(scenario, config.demo_episodes, num_envs=config.num_envs, seed=config.seed,
                                      start_jitter_m=config.start_jitter_m, device=dev, demonstrator=start,
                                      action_noise=config.demo_action_noise)
-        if not resume and isinstance(learner, SACLearner):
-            for _ in range(config.bc_pretrain_updates):
-                learner.behaviour_clone(demos.sample(config.batch_size))
+        cloned = not resume and isinstance(learner, SACLearner) and config.bc_pretrain_updates > 0
+        for _ in range(config.bc_pretrain_updates if cloned else 0):
+            learner.behaviour_clone(demos.sample(config.batch_size))
 
     def sample() -> Batch:
         if demos is None:
@@ -339,7 +340,6 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
                mininterval=2.0, dynamic_ncols=True, file=sys.stderr)
     with CsvLog(out / "metrics.csv", METRICS_FIELDS) as metrics, CsvLog(out / "eval.csv", EVAL_FIELDS) as evals:
         try:
-            cloned = demos is not None and isinstance(learner, SACLearner) and config.bc_pretrain_updates > 0
             if (config.init_checkpoint or cloned) and progress.episodes == 0 and not resume:
                 evaluate_now()  # the warm start's or the clone's own figure: what training has to beat
             while progress.episodes < stop_at:
