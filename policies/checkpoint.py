@@ -247,16 +247,20 @@ def shipped_checkpoints() -> list[str]:
 def load_policy(spec: str, scenario: Scenario) -> Policy:
     """Resolve `--policy SPEC` for `scenario` into a `Policy`.
 
-    SPEC is 'planner' (the classical reference), 'default' (the shipped MATRS checkpoint for
+    SPEC is 'planner' (the classical reference), 'planner-tuned' (its plan tuned in the world
+    model first, `policies.planner.tune`), 'default' (the shipped MATRS checkpoint for
     scenario.name and its dynamics, else the ideal one with a warning), the name of a shipped checkpoint (e.g. 'matrs-benchmark-10mb') or a path.
     Raises CheckpointError with what is available when nothing matches.
     """
-    if spec == "planner":
-        from policies.planner.policy import (
-            PlannerPolicy,  # lazily: the planner is its own module
-        )
+    if spec in ("planner", "planner-tuned"):
+        # lazily: the planner is its own module
+        from policies.planner.policy import PlannerPolicy
+        from policies.planner.tune import make_tuned_plan
 
-        return PlannerPolicy(scenario)
+        if spec == "planner":
+            return PlannerPolicy(scenario)
+        print(f"tuning the planner's plan for {scenario.name} in the world model (a minute or more)", file=sys.stderr)
+        return PlannerPolicy(scenario, make_tuned_plan(scenario))
     if spec == "default":
         name = f"{DEFAULT_ALGORITHM}-{trained_name(scenario)}"
         ideal = f"{DEFAULT_ALGORITHM}-{scenario.name}"
@@ -271,7 +275,7 @@ def load_policy(spec: str, scenario: Scenario) -> Policy:
                 f"(shipped: {shipped}); train one with `agrifleet train` or pass --policy PATH or --policy planner"
             )
         return policy_from_file(PRETRAINED_DIR / f"{name}.pt", scenario)
-    return policy_from_file(checkpoint_file(spec, "--policy", also="'planner', 'default' or "), scenario)
+    return policy_from_file(checkpoint_file(spec, "--policy", also="'planner', 'planner-tuned', 'default' or "), scenario)
 
 
 def checkpoint_file(spec: str, option: str, also: str = "") -> Path:

@@ -55,6 +55,9 @@ class TrainConfig:
     demo_action_noise: float = 0.0
     """σ of Gaussian noise on the demonstrator's actions while the demonstrations are flown (DART;
     `policies.demonstrations`): they then show the way back from a clone's own errors (0 = none)."""
+    demo_plan_tuning: int = 0
+    """CEM iterations refining the demonstrating planner's plan in the world model first
+    (`policies.planner.tune`, as `agrifleet plan --tune`); 0 = the plan as `agrifleet plan` makes it."""
     bc_pretrain_updates: int = 0
     """Behaviour-cloning steps of the actors on the demonstration buffer before the first env step (SAC only)."""
     bc_weight: float = 0.0
@@ -126,6 +129,11 @@ class TrainConfig:
             raise ValueError(f"dynamics_spread must be in [0, 1), got {self.dynamics_spread}")
         if self.demo_action_noise < 0.0:
             raise ValueError(f"demo_action_noise must be >= 0, got {self.demo_action_noise}")
+        if self.demo_plan_tuning < 0:
+            raise ValueError(f"demo_plan_tuning must be >= 0, got {self.demo_plan_tuning}")
+        if self.demo_plan_tuning > 0 and self.init_checkpoint:
+            raise ValueError("demo_plan_tuning tunes the planner's plan, but a run from init_checkpoint is demonstrated "
+                             "by the policy it starts from")
         if not 0.0 <= self.demo_fraction <= 1.0:
             raise ValueError(f"demo_fraction must be in [0, 1], got {self.demo_fraction}")
         if self.eval_jitter_starts < 0:
@@ -204,6 +212,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         "bc_pretrain_updates": 10000,
     },
 }
+# cpu-dart demonstrated by the planner with its plan tuned in the world model first
+# (`agrifleet plan --tune`): on benchmark-10mb the clone alone then completes in 185 steps
+# (the tuned plan 183, the untuned one 196).
+PRESETS["cpu-dart-tuned"] = {**PRESETS["cpu-dart"], "demo_plan_tuning": 25}
 
 
 def make_config(preset: str, **overrides: Any) -> TrainConfig:

@@ -23,7 +23,8 @@ The files, all under RESULTS (default `results/`):
 - `planner.csv` (`--refresh-planner`): scenario, planner_steps, lower_bound_steps,
   collection_rate, energy_kj, jittered_completed — `agrifleet plan`'s measured episode (seed
   0) and how many of the jittered starts below the planner completes; planner_steps is
-  empty where it did not complete; energy_kj is the team's Σ_k E_k (Eq. 4), kJ.
+  empty where it did not complete; energy_kj is the team's Σ_k E_k (Eq. 4), kJ;
+  tuned_steps and tuned_jittered_completed the same two for `agrifleet plan --tune`.
 - `shipped.csv` (`--refresh-shipped`): one row per scenario: the checkpoint `--policy default`
   resolves to and its sha256, or the error it refuses with (`outcome`); the evaluation
   (`policies.evaluate.evaluate`, one deterministic episode, seed 0: completion_steps, empty
@@ -80,7 +81,8 @@ PAPER_TABLE4: dict[str, dict[str, int | None]] = {
               "medium": 709, "large": 746},
 }
 
-PLANNER_FIELDS = ["scenario", "planner_steps", "lower_bound_steps", "collection_rate", "energy_kj", "jittered_completed"]
+PLANNER_FIELDS = ["scenario", "planner_steps", "lower_bound_steps", "collection_rate", "energy_kj", "jittered_completed",
+                  "tuned_steps", "tuned_jittered_completed"]
 SHIPPED_FIELDS = ["scenario", "checkpoint", "sha256", "outcome", "eval_dynamics", "completion_steps", "collection_rate",
                   "energy_kj", "safety_events", "jittered_completed", "jittered_starts", "algorithm", "preset", "seed",
                   "trained_dynamics", "first_100_episode", "first_100_wall_s", "first_100_steps", "best_episode",
@@ -136,10 +138,14 @@ def _team_energy_kj(per_uav_kj: Sequence[float]) -> float:
 
 
 def planner_row(scenario: Scenario) -> dict[str, Any]:
-    """What `agrifleet plan SCENARIO --json` measures (`run_planner`, seed 0), as a planner.csv row."""
+    """What `agrifleet plan SCENARIO --json` measures (`run_planner`, seed 0), and `--tune --json`
+    beside it, as a planner.csv row."""
     from policies.planner.policy import PlannerPolicy, run_planner
+    from policies.planner.tune import make_tuned_plan
 
     result = run_planner(scenario, seed=0)
+    tuned = PlannerPolicy(scenario, make_tuned_plan(scenario))
+    tuned_result = run_planner(scenario, seed=0, policy=tuned)
     return {
         "scenario": result.scenario_name,
         "planner_steps": "" if result.planner_steps is None else result.planner_steps,
@@ -147,6 +153,8 @@ def planner_row(scenario: Scenario) -> dict[str, Any]:
         "collection_rate": round(result.collection_rate, 6),
         "energy_kj": _team_energy_kj([e / 1e3 for e in result.energy_j]),
         "jittered_completed": _jittered(scenario, PlannerPolicy(scenario)).completed,
+        "tuned_steps": "" if tuned_result.planner_steps is None else tuned_result.planner_steps,
+        "tuned_jittered_completed": _jittered(scenario, tuned).completed,
     }
 
 
@@ -328,9 +336,11 @@ def _planner_rows(planner: list[dict[str, str]] | None, columns: list[str]) -> l
 
     def cell(scenario: str, key: str) -> str:
         row = by_scenario.get(scenario)
-        return NOT_TRAINED if row is None else _steps(row[key])
+        return NOT_TRAINED if row is None or row.get(key) is None else _steps(row[key])
 
     return [_line(["ours: classical planner", *(cell(c, "planner_steps") for c in columns), "`results/planner.csv`"]),
+            _line(["ours: classical planner, tuned (`plan --tune`)", *(cell(c, "tuned_steps") for c in columns),
+                   "`results/planner.csv`"]),
             _line(["ours: lower bound", *(cell(c, "lower_bound_steps") for c in columns), "`results/planner.csv`"])]
 
 
@@ -353,26 +363,27 @@ def ablation(results: Path) -> str:
     return "\n".join(part for part in [text, *missing, *figures] if part)
 
 
-def _versus(row: dict[str, str], planner: dict[str, str] | None) -> str:
-    """'met' when the policy completes in no more steps than the planner, else 'missed'."""
-    if planner is None or not planner["planner_steps"]:
+def _versus(row: dict[str, str], planner: dict[str, str] | None, key: str = "planner_steps") -> str:
+    """'met' when the policy completes in no more steps than the planner (`key`: planner_steps
+    or tuned_steps), else 'missed'."""
+    if planner is None or not planner.get(key):
         return NOT_TRAINED
     if not row["completion_steps"]:
         return "missed (not completed)"
-    diff = int(row["completion_steps"]) - int(planner["planner_steps"])
+    diff = int(row["completion_steps"]) - int(planner[key])
     if diff < 0:
         return f"met ({-diff} fewer step{'s' if diff < -1 else ''})"
     return "met (ties)" if diff == 0 else f"missed ({diff} more step{'s' if diff > 1 else ''})"
 
 
 def _of(row: dict[str, str], planner: dict[str, str] | None) -> str:
-    """'5 of 8 (8)': the jittered starts the checkpoint completes, the planner's beside them;
-    n/t for a row recorded before the files had the columns."""
+    """'5 of 8 (8, 7)': the jittered starts the checkpoint completes, the planner's and the tuned
+    planner's beside them; n/t for a row recorded before the files had the columns."""
     completed, starts = row.get("jittered_completed", ""), row.get("jittered_starts", "")
     if completed == "" or starts == "":
         return NOT_TRAINED
-    theirs = (planner or {}).get("jittered_completed", "")
-    return f"{completed} of {starts}" + (f" ({theirs})" if theirs != "" else "")
+    theirs = [v for v in ((planner or {}).get(k) or "" for k in ("jittered_completed", "tuned_jittered_completed")) if v]
+    return f"{completed} of {starts}" + (f" ({', '.join(theirs)})" if theirs else "")
 
 
 def _first_clause(error: str) -> str:
@@ -390,22 +401,24 @@ def shipped_table(shipped: list[dict[str, str]] | None, planner: list[dict[str, 
         return f"{NOT_TRAINED}: no `results/shipped.csv` yet; `python -m policies.report --refresh-shipped` makes it.\n"
     plans = {row["scenario"]: row for row in planner or []}
     lines = [
-        "| scenario | `--policy default` | trained with | completion steps | collection | energy Σ UAVs | planner | lower bound "
-        f"| vs planner | completes from {JITTERED_STARTS[0]} starts ±{JITTERED_STARTS[1]:g} m (planner) |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| scenario | `--policy default` | trained with | completion steps | collection | energy Σ UAVs | planner "
+        "| tuned planner | lower bound | vs planner | vs tuned planner "
+        f"| completes from {JITTERED_STARTS[0]} starts ±{JITTERED_STARTS[1]:g} m (planner, tuned) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for row in shipped:
         plan = plans.get(row["scenario"])
-        bound = [_steps(plan["planner_steps"]), plan["lower_bound_steps"]] if plan else [NOT_TRAINED, NOT_TRAINED]
+        bound = ([_steps(plan["planner_steps"]), (NOT_TRAINED if plan.get("tuned_steps") is None else _steps(plan["tuned_steps"])), plan["lower_bound_steps"]]
+                 if plan else [NOT_TRAINED] * 3)
         if row["outcome"] != FLOWN:
             lines.append(_line([row["scenario"], f"refused, nothing flown: {_first_clause(row['outcome'])}", NOT_TRAINED, NOT_TRAINED,
-                                NOT_TRAINED, NOT_TRAINED, *bound, NOT_TRAINED, NOT_TRAINED]))
+                                NOT_TRAINED, NOT_TRAINED, *bound, NOT_TRAINED, NOT_TRAINED, NOT_TRAINED]))
             continue
         planner_energy = f" ({float(plan['energy_kj']):.2f} kJ)" if plan else ""
         lines.append(_line([
             row["scenario"], f"`{row['checkpoint']}`", _trained_with(row), _steps(row["completion_steps"]),
-            _percent(row["collection_rate"]), f"{float(row['energy_kj']):.2f} kJ", bound[0] + planner_energy, bound[1],
-            _versus(row, plan), _of(row, plan),
+            _percent(row["collection_rate"]), f"{float(row['energy_kj']):.2f} kJ", bound[0] + planner_energy, *bound[1:],
+            _versus(row, plan), _versus(row, plan, "tuned_steps"), _of(row, plan),
         ]))
     lines += ["", "| checkpoint | first 100 % (episode, wall time, steps) | best evaluation (episode, wall time) "
               "| episodes trained | wall time | sha256 |", "|---|---|---|---|---|---|"]

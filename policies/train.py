@@ -8,7 +8,8 @@ ended, while `terminated` (completion or energy) stops the bootstrap.
 With `demo_episodes` the planner's flights (`policies.demonstrations`) fill a second buffer
 and every mini-batch draws `demo_fraction` of its rows from it (RLPD); a SAC actor may first
 be behaviour-cloned on them for `bc_pretrain_updates` steps (the clone is evaluated at episode 0),
-and with `demo_action_noise` they are flown with noise on the planner's actions (DART).
+and with `demo_action_noise` they are flown with noise on the planner's actions (DART);
+with `demo_plan_tuning` the planner's plan is tuned in the world model first (`policies.planner.tune`).
 
 With `dynamics_spread` s > 0 every training episode flies vehicles whose response parameters
 are drawn around the scenario's `[dynamics]` (`sim.env.BatchedEnv`), so one checkpoint copes
@@ -58,6 +59,8 @@ from policies.config import SAC_CRITICS, TrainConfig, config_from_dict, make_con
 from policies.ddpg import DDPGLearner
 from policies.demonstrations import demonstration_buffer
 from policies.evaluate import EvalResult, evaluate
+from policies.planner.policy import PlannerPolicy
+from policies.planner.tune import make_tuned_plan
 from policies.sac import SACLearner
 from sim.scenario import Scenario, with_dynamics
 
@@ -260,8 +263,11 @@ def _train(scenario: Scenario, config: TrainConfig, out: Path, dev: torch.device
     if config.demo_episodes > 0:
         # RLPD's offline half of every batch: the planner's flights (flown again on --resume, like 𝒟 refilled).
         # A fine-tuned run is demonstrated by the policy it starts from (policies.demonstrations).
+        demonstrator = start
+        if config.demo_plan_tuning > 0:
+            demonstrator = PlannerPolicy(scenario, make_tuned_plan(scenario, config.demo_plan_tuning, seed=config.seed))
         demos = demonstration_buffer(scenario, config.demo_episodes, num_envs=config.num_envs, seed=config.seed,
-                                     start_jitter_m=config.start_jitter_m, device=dev, demonstrator=start,
+                                     start_jitter_m=config.start_jitter_m, device=dev, demonstrator=demonstrator,
                                      action_noise=config.demo_action_noise)
         cloned = not resume and isinstance(learner, SACLearner) and config.bc_pretrain_updates > 0
         for _ in range(config.bc_pretrain_updates if cloned else 0):

@@ -37,7 +37,7 @@ if TYPE_CHECKING:  # the verb's options are built on every `agrifleet` start: ke
 def add_fly_arguments(fly: argparse.ArgumentParser) -> None:
     """The options of `agrifleet fly` (main.py adds the subparser and calls this)."""
     fly.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
-    fly.add_argument("--policy", default="default", help="checkpoint path, shipped name, 'default' or 'planner'")
+    fly.add_argument("--policy", default="default", help="checkpoint path, shipped name, 'default', 'planner' or 'planner-tuned'")
     where = fly.add_mutually_exclusive_group()
     where.add_argument("--mock", action="store_true", help="fly the scenario's K in-process mock autopilots (default)")
     where.add_argument("--connect", nargs="+", metavar="URL", default=None,

@@ -153,6 +153,9 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--json", action="store_true", help="print the result as one JSON object")
     plan.add_argument("--plot", type=cli_args.output_file, default=None, metavar="FILE", help="draw the planner's trajectories (PNG)")
     plan.add_argument("--seed", type=int, default=0, help="env seed of the measured episode")
+    plan.add_argument("--tune", action="store_true",
+                      help="refine the plan's hold points, leave shares and helper offsets in the world model first "
+                           "(cross-entropy search, about a minute; policies/planner/tune.py)")
     _add_dynamics_option(plan)
     plan.set_defaults(handler=_outside_fleet("plan"))
 
@@ -190,7 +193,8 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--preset", choices=list(PRESETS), default="paper",
                        help="paper = Table 3 exactly (default); cpu = small, converges on 2 cores; "
                             "cpu-demos = cpu with the planner's demonstrations (RLPD, BC pre-training); "
-                            "cpu-dart = cpu-demos with noisy demonstrations (DART) and a longer clone")
+                            "cpu-dart = cpu-demos with noisy demonstrations (DART) and a longer clone; "
+                            "cpu-dart-tuned = cpu-dart demonstrated by the tuned plan (`plan --tune`)")
     train.add_argument("--seed", type=int, default=0, help="seed of networks, exploration and env (default 0)")
     train.add_argument("--episodes", type=cli_args.positive_int, default=None, help="training episodes (default: the preset's)")
     train.add_argument("--out", type=cli_args.output_dir, default=None, metavar="DIR", help="run folder (default runs/ALGO-SCENARIO-PRESET-sSEED)")
@@ -213,7 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     evaluate = verbs.add_parser("eval", help="evaluate a policy deterministically (collection, completion steps, energy)")
     evaluate.add_argument("scenario", metavar="SCENARIO", help="scenario TOML file")
-    evaluate.add_argument("--policy", default="default", help="checkpoint path, shipped name, 'default' or 'planner'")
+    evaluate.add_argument("--policy", default="default", help="checkpoint path, shipped name, 'default', 'planner' or 'planner-tuned'")
     evaluate.add_argument("--episodes", type=cli_args.positive_int, default=1)
     evaluate.add_argument("--seed", type=int, default=0)
     evaluate.add_argument("--jitter", type=float, default=0.0, metavar="M", help="± start-position jitter in metres")

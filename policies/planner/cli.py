@@ -1,4 +1,4 @@
-"""`agrifleet plan SCENARIO [--json] [--plot FILE]`: plan, fly through the env, report."""
+"""`agrifleet plan SCENARIO [--json] [--plot FILE] [--tune]`: plan (and tune), fly through the env, report."""
 
 from __future__ import annotations
 
@@ -7,7 +7,9 @@ import json
 
 import torch
 
-from policies.planner.policy import PlanResult, run_planner
+from policies.planner.plan import Plan
+from policies.planner.policy import PlannerPolicy, PlanResult, run_planner
+from policies.planner.tune import make_tuned_plan
 from sim.scenario import load_scenario, with_dynamics
 
 
@@ -27,20 +29,31 @@ def result_json(result: PlanResult) -> dict[str, object]:
         "assignment": [list(a) for a in plan.assignment],
         "station_radius_m": plan.station_radius_m,
         "tours": [
-            [{"sensors": list(plan.stations[s].sensors), "hold_xy_m": list(plan.stations[s].centre_xy_m)} for s in tour]
+            [{"sensors": list(plan.stations[s].sensors), "hold_xy_m": list(hold_point_m(plan, s)),
+              "leave_fraction": plan.leave_fractions[s] if plan.leave_fractions else 0.0} for s in tour]
             for tour in plan.tours
         ],
         "estimated_steps": list(plan.estimated_steps),
+        "tuned": plan.tuned,
+        "helper_shifts_m": [list(v) for v in plan.helper_shifts_m],
     }
+
+
+def hold_point_m(plan: Plan, station: int) -> tuple[float, float]:
+    """Where the owner holds at `station` while all its sensors hold data (tuned shift included)."""
+    x, y = plan.stations[station].centre_xy_m
+    dx, dy = plan.hold_offsets_m[station] if plan.hold_offsets_m else (0.0, 0.0)
+    return (x + dx, y + dy)
 
 
 def result_report(result: PlanResult) -> str:
     plan = result.plan
-    lines = [f"{result.scenario_name}: classical planner (station radius {plan.station_radius_m:.1f} m)"]
+    tuned = ", tuned in the world model" if plan.tuned else ""
+    lines = [f"{result.scenario_name}: classical planner (station radius {plan.station_radius_m:.1f} m{tuned})"]
     for k, tour in enumerate(plan.tours):
         legs = " -> ".join(
-            f"[{','.join(str(n) for n in plan.stations[s].sensors)}]@({plan.stations[s].centre_xy_m[0]:.0f},"
-            f"{plan.stations[s].centre_xy_m[1]:.0f})"
+            f"[{','.join(str(n) for n in plan.stations[s].sensors)}]@({hold_point_m(plan, s)[0]:.0f},"
+            f"{hold_point_m(plan, s)[1]:.0f})" + (f" leave {plan.leave_fractions[s]:.0%}" if plan.tuned else "")
             for s in tour
         ) or "(no stations: helps the others)"
         lines.append(f"  UAV {k}: {legs}  (cost model {plan.estimated_steps[k]} steps)")
@@ -57,11 +70,12 @@ def result_report(result: PlanResult) -> str:
 
 
 def cli_main(args: argparse.Namespace) -> int:
-    """`agrifleet plan SCENARIO [--json] [--plot FILE] [--seed N] [--dynamics D]`; a bad
+    """`agrifleet plan SCENARIO [--json] [--plot FILE] [--seed N] [--dynamics D] [--tune]`; a bad
     scenario or `--dynamics` raises `ScenarioError`, which the command line prints."""
     scenario = with_dynamics(load_scenario(args.scenario), args.dynamics)
     torch.set_num_threads(1)
-    result = run_planner(scenario, seed=args.seed)
+    policy = PlannerPolicy(scenario, make_tuned_plan(scenario)) if args.tune else None
+    result = run_planner(scenario, seed=args.seed, policy=policy)
     if args.plot:
         from policies.plots import save_trajectory_plot
 

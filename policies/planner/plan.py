@@ -24,7 +24,10 @@ so that lag, noise or other UAVs' work never leave it following a stale schedule
   still non-empty sensors, so as sensors empty it closes in on the rest (higher rate);
 - with its own tour done it helps: it goes to the station of the nearest non-empty sensor;
 - a helper holds off the station's point by 2 d_safe on a per-UAV bearing 2πk/K, so it
-  keeps clear of the owner and of other helpers there. (A UAV's action may depend only on
+  keeps clear of the owner and of other helpers there;
+- a tuned plan (`policies.planner.tune`) shifts each station's hold point, lets its owner
+  move on while each member still holds up to a leave share of its data, and shifts each
+  helper's offset; an untuned plan has none of the three and flies as above. (A UAV's action may depend only on
   its own observation and the ledger, so separation is arranged by the plan, not by
   watching the others; candidate plans with conflicts in the world model lose to clean
   ones.)
@@ -95,6 +98,19 @@ class Plan:
     """Per UAV, the cost model's steps for its tour (travel + dwell, no help from others)."""
     simulated_steps: int | None = None
     """Completion steps when this plan was flown through the world model (None: did not finish)."""
+    hold_offsets_m: tuple[tuple[float, float], ...] = ()
+    """Per station, the owner's hold point relative to its sensors' circle centre (empty: none;
+    set by `policies.planner.tune`, like the two fields below)."""
+    leave_fractions: tuple[float, ...] = ()
+    """Per station, the owner moves on once every member holds at most this fraction of its
+    volume V_n (empty: once all are empty); what is left comes in on the way out or from helpers."""
+    helper_shifts_m: tuple[tuple[float, float], ...] = ()
+    """Per UAV, added to its helper offset (`helper_offsets_m`) when it helps (empty: none)."""
+
+    @property
+    def tuned(self) -> bool:
+        """Whether `policies.planner.tune` set any of the three fields above."""
+        return bool(self.hold_offsets_m or self.leave_fractions or self.helper_shifts_m)
 
     @property
     def assignment(self) -> tuple[tuple[int, ...], ...]:
@@ -193,16 +209,26 @@ class PlanFollower:
     _station_of: np.ndarray = field(init=False, repr=False)
     _members: np.ndarray = field(init=False, repr=False)
     """[S, N] bool: sensor n belongs to station s."""
+    _hold_offsets: np.ndarray = field(init=False, repr=False)
+    """[S, 2] the owner's shift of each station's hold point."""
+    _leave_bits: np.ndarray = field(init=False, repr=False)
+    """[S, N] bits a member may still hold when the owner counts its station as done."""
     _circle_centres: dict[tuple[int, ...], np.ndarray] = field(init=False, repr=False, default_factory=dict)
 
     def __post_init__(self) -> None:
-        n, stations = self.scenario.num_sensors, self.plan.stations
+        n, stations, plan = self.scenario.num_sensors, self.plan.stations, self.plan
         self._offsets = helper_offsets_m(self.scenario)
+        if plan.helper_shifts_m:
+            self._offsets = self._offsets + np.array(plan.helper_shifts_m, dtype=np.float64).reshape(-1, 2)
         self._station_of = np.empty(n, dtype=np.int64)
         self._members = np.zeros((len(stations), n), dtype=bool)
         for s, station in enumerate(stations):
             self._station_of[list(station.sensors)] = s
             self._members[s, list(station.sensors)] = True
+        self._hold_offsets = (np.array(plan.hold_offsets_m, dtype=np.float64).reshape(-1, 2) if plan.hold_offsets_m
+                              else np.zeros((len(stations), 2)))
+        leave = np.array(plan.leave_fractions, dtype=np.float64) if plan.leave_fractions else np.zeros(len(stations))
+        self._leave_bits = leave[:, None] * self.scenario.sensor_volume_bits[None, :]
 
     def _centre(self, sensors: tuple[int, ...]) -> np.ndarray:
         if sensors not in self._circle_centres:
@@ -215,7 +241,8 @@ class PlanFollower:
         is empty (hover)."""
         open_sensors = remaining_bits > 0.0
         is_open = open_sensors.tolist()
-        station_open = (self._members & open_sensors).any(-1).tolist()
+        # A station is its owner's until every member is down to its leave share (0: empty).
+        station_open = (self._members & (remaining_bits[None, :] > self._leave_bits)).any(-1).tolist()
         stations = [next((s for s in self.plan.tours[agent] if station_open[s]), -1) for agent in agents]
         helpers = [i for i, s in enumerate(stations) if s < 0]
         open_idx = np.flatnonzero(open_sensors)
@@ -230,11 +257,12 @@ class PlanFollower:
         if not rows:
             return [None] * len(stations)
         # The centre of the smallest circle around each station's non-empty sensors (helpers
-        # shifted by their offset), kept inside the field.
+        # shifted by their offset, owners by the station's), kept inside the field.
         centres = {s: self._centre(tuple(n for n in self.plan.stations[s].sensors if is_open[n]))
                    for s in {stations[i] for i in rows}}
         helping = set(helpers)
-        shift = np.where(np.array([i in helping for i in rows])[:, None], self._offsets[[agents[i] for i in rows]], 0.0)
+        shift = np.where(np.array([i in helping for i in rows])[:, None], self._offsets[[agents[i] for i in rows]],
+                         self._hold_offsets[[stations[i] for i in rows]])
         size = self.scenario.field_size_m
         points = np.clip(np.array([centres[stations[i]] for i in rows]) + shift, FIELD_MARGIN_M, size - FIELD_MARGIN_M)
         targets: list[np.ndarray | None] = [None] * len(stations)
@@ -285,12 +313,18 @@ def simulate_plan(scenario: Scenario, plan: Plan) -> SimulatedRun:
     return SimulatedRun(completed, int(state.steps), fraction, int(state.safety_events.sum()))
 
 
+def run_key(run: SimulatedRun) -> tuple[float, float, float, float]:
+    """How flown plans rank (`make_plan`, `policies.planner.tune`), lower first: one that
+    completes, then one free of separation conflicts, then the fewest steps, then the most data."""
+    return (0.0 if run.completed else 1.0, float(run.safety_events > 0), float(run.steps), -run.collected_fraction)
+
+
 def make_plan(scenario: Scenario) -> Plan:
     """The plan for `scenario`: every candidate station radius planned and flown in the
     world model, the best kept: one that completes, then one free of separation conflicts,
     then the fewest steps (or, if none completes, the most data)."""
     r_max = max_station_radius_m(scenario)
-    best: tuple[tuple[float, ...], Plan] | None = None
+    best: tuple[tuple[float, float, float, float], Plan] | None = None
     seen: set[tuple[Station, ...]] = set()
     for fraction in RADIUS_FRACTIONS:
         radius = fraction * r_max
@@ -302,11 +336,11 @@ def make_plan(scenario: Scenario) -> Plan:
         seen.add(stations)
         plan = plan_for_stations(scenario, stations, radius)
         run = simulate_plan(scenario, plan)
-        key = (0.0 if run.completed else 1.0, float(run.safety_events > 0), float(run.steps), -run.collected_fraction)
+        key = run_key(run)
         if best is None or key < best[0]:
             best = (key, replace(plan, simulated_steps=run.steps if run.completed else None))
     assert best is not None
     return best[1]
 
 
-__all__ = ["Plan", "PlanFollower", "SimulatedRun", "Station", "make_plan", "plan_for_stations", "simulate_plan"]
+__all__ = ["Plan", "PlanFollower", "SimulatedRun", "Station", "make_plan", "plan_for_stations", "run_key", "simulate_plan"]

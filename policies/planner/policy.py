@@ -36,6 +36,7 @@ class PlannerPolicy(Policy):
     def __init__(self, scenario: Scenario, plan: Plan | None = None) -> None:
         self.scenario = scenario
         self.plan = plan if plan is not None else make_plan(scenario)
+        self.name = "planner-tuned" if self.plan.tuned else "planner"
         self.follower = PlanFollower(scenario, self.plan)
 
     def reset(self) -> None:

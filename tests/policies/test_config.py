@@ -68,3 +68,9 @@ def test_cpu_dart_is_cpu_demos_with_noisy_demonstrations_and_a_longer_clone() ->
     assert replace(dart, preset="cpu-demos", demo_action_noise=0.0, demo_episodes=16, bc_pretrain_updates=2000) == demos
     with pytest.raises(ValueError, match="demo_action_noise must be >= 0, got -0.3"):
         make_config("cpu-dart", demo_action_noise=-0.3)
+
+
+def test_cpu_dart_tuned_is_cpu_dart_with_the_plan_tuned() -> None:
+    tuned, dart = make_config("cpu-dart-tuned"), make_config("cpu-dart")
+    assert dart.demo_plan_tuning == 0 and tuned.demo_plan_tuning == 25
+    assert replace(tuned, preset="cpu-dart", demo_plan_tuning=0) == dart

@@ -11,14 +11,15 @@ from typing import Any
 import pytest
 
 from policies.config import make_config
-from policies.planner.policy import run_planner
+from policies.evaluate import evaluate
+from policies.planner.policy import PlannerPolicy, run_planner
 from policies.report import (
+    JITTERED_STARTS,
     PLANNER_FIELDS,
     SHIPPED_FIELDS,
     blocks,
     main,
     plain_run,
-    planner_row,
     read_csv,
     read_runs,
     replace_blocks,
@@ -59,7 +60,7 @@ def synthetic(tmp_path: Path) -> Path:
     ])
     write_csv(results / "planner.csv", PLANNER_FIELDS, [
         {"scenario": "benchmark-10mb", "planner_steps": 196, "lower_bound_steps": 172, "collection_rate": 1.0, "energy_kj": 7.554,
-         "jittered_completed": 8},
+         "jittered_completed": 8, "tuned_steps": 183, "tuned_jittered_completed": 7},
         {"scenario": "medium", "planner_steps": "", "lower_bound_steps": 297, "collection_rate": 0.98, "energy_kj": 12.5},
     ])
     write_csv(results / "shipped.csv", SHIPPED_FIELDS, [
@@ -85,6 +86,8 @@ def test_table4_cells_give_best_mean_sd_dash_and_not_trained(synthetic: Path) ->
                                              "| `results/checkpoints` |")
     assert rows["ours: shipped checkpoints (`--policy default`)"].startswith("| ours: shipped checkpoints (`--policy default`) | 200 | n/t |")
     assert rows["ours: classical planner"].startswith("| ours: classical planner | 196 | n/t | n/t | n/t | n/t | – | n/t |")
+    assert rows["ours: classical planner, tuned (`plan --tune`)"].startswith(
+        "| ours: classical planner, tuned (`plan --tune`) | 183 | n/t | n/t | n/t | n/t | – | n/t |")
     assert rows["ours: lower bound"].startswith("| ours: lower bound | 172 | n/t | n/t | n/t | n/t | 297 | n/t |")
     assert rows["paper: MATD3"] == "| paper: MATD3 | – | 349 | 387 | – | 464 |  |  | paper, Table 4 |"
     assert rows["paper: MATRS"] == "| paper: MATRS | 309 | 317 | 322 | 337 | 343 | 709 | 746 | paper, Table 4 and 6 |"
@@ -118,9 +121,10 @@ def test_ablation_joins_both_halves_into_one_table(synthetic: Path) -> None:
 def test_shipped_table_sets_the_policy_beside_the_planner_and_says_where_default_refuses(synthetic: Path) -> None:
     rows = table_lines(blocks(synthetic)["shipped"])
     assert rows["benchmark-10mb"] == ("| benchmark-10mb | `matrs-benchmark-10mb` | MATRS cpu-demos, seed 0, ideal dynamics | 200 "
-                                      "| 100.0 % | 7.50 kJ | 196 (7.55 kJ) | 172 | missed (4 more steps) | 7 of 8 (8) |")
+                                      "| 100.0 % | 7.50 kJ | 196 (7.55 kJ) | 183 | 172 | missed (4 more steps) "
+                                      "| missed (17 more steps) | 7 of 8 (8, 7) |")
     assert rows["medium"] == ("| medium | refused, nothing flown: no shipped MATRS checkpoint for scenario 'medium' "
-                              "| n/t | n/t | n/t | n/t | – | 297 | n/t | n/t |")
+                              "| n/t | n/t | n/t | n/t | – | – | 297 | n/t | n/t | n/t |")
     assert rows["`matrs-benchmark-10mb`"] == "| `matrs-benchmark-10mb` | 16, 19 s, 202 steps | 369, 384 s | 600 | 556 s | `c527c078cda1` |"
 
 
@@ -195,7 +199,14 @@ def test_committed_planner_rows_are_what_the_planner_measures() -> None:
     assert int(row["lower_bound_steps"]) == result.lower_bound_steps
     assert float(row["collection_rate"]) == pytest.approx(result.collection_rate, abs=1e-6)
     assert float(row["energy_kj"]) == pytest.approx(sum(result.energy_j) / 1e3, abs=1e-3)
-    assert int(row["jittered_completed"]) == planner_row(load_scenario(REPO_ROOT / "scenarios" / "benchmark-10mb.toml"))["jittered_completed"]
+    starts, jitter_m = JITTERED_STARTS
+    scenario = load_scenario(REPO_ROOT / "scenarios" / "benchmark-10mb.toml")
+    jittered = evaluate(scenario, PlannerPolicy(scenario), episodes=starts, seed=0, start_jitter_m=jitter_m)
+    assert int(row["jittered_completed"]) == jittered.completed
+    # Tuning (a minute a scenario, `planner_row`) is not redone here; it only ever gains on the plan.
+    for each in rows:
+        assert int(each["lower_bound_steps"]) <= int(each["tuned_steps"]) <= int(each["planner_steps"])
+        assert 0 <= int(each["tuned_jittered_completed"]) <= starts
 
 
 def test_a_sweep_run_not_started_yet_is_no_run_in_table4(tmp_path: Path) -> None:

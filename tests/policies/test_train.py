@@ -242,6 +242,25 @@ def test_a_fine_tuned_run_is_demonstrated_by_the_policy_it_starts_from(short: Sc
     assert not torch.allclose(planner.actions[rows_], actions)
 
 
+def test_demo_plan_tuning_demonstrates_with_the_tuned_plan(short: Scenario, tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    import policies.train as train_module
+    from policies.planner.policy import PlannerPolicy
+
+    demonstrators = []
+    real = train_module.demonstration_buffer
+
+    def spy(*args: object, **kwargs: object) -> object:
+        demonstrators.append(kwargs["demonstrator"])
+        return real(*args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(train_module, "demonstration_buffer", spy)
+    config = make_config("cpu-dart-tuned", **TINY, demo_plan_tuning=1, demo_episodes=4, bc_pretrain_updates=4)
+    train(short, config, tmp_path, device="cpu", show_progress=False)
+    [demonstrator] = demonstrators
+    assert isinstance(demonstrator, PlannerPolicy) and demonstrator.plan.tuned
+
+
 @pytest.mark.parametrize(("extra", "message"), [
     (["--init", "matrs-medium"], "trained for K=3 UAVs, N=20 sensors"),  # another scenario's shape
     (["--algo", "maddpg", "--init", "matrs-benchmark-10mb"], "gaussian actors"),
