@@ -408,8 +408,10 @@ def shipped_table(shipped: list[dict[str, str]] | None, planner: list[dict[str, 
     ]
     for row in shipped:
         plan = plans.get(row["scenario"])
-        bound = ([_steps(plan["planner_steps"]), (NOT_TRAINED if plan.get("tuned_steps") is None else _steps(plan["tuned_steps"])), plan["lower_bound_steps"]]
-                 if plan else [NOT_TRAINED] * 3)
+        bound = [NOT_TRAINED] * 3
+        if plan:
+            tuned = NOT_TRAINED if plan.get("tuned_steps") is None else _steps(plan["tuned_steps"])  # older files lack it
+            bound = [_steps(plan["planner_steps"]), tuned, plan["lower_bound_steps"]]
         if row["outcome"] != FLOWN:
             lines.append(_line([row["scenario"], f"refused, nothing flown: {_first_clause(row['outcome'])}", NOT_TRAINED, NOT_TRAINED,
                                 NOT_TRAINED, NOT_TRAINED, *bound, NOT_TRAINED, NOT_TRAINED, NOT_TRAINED]))

@@ -15,6 +15,7 @@ import dataclasses
 import datetime as dt
 import json
 import math
+import random
 import signal
 import socket
 import sys
@@ -144,16 +145,23 @@ def event_loop_factory(kind: str = "auto") -> Any:
     return uvloop.new_event_loop
 
 
+PORT_POOL = range(20000, 32768)
+"""Where `free_base_port` looks: below every common ephemeral range (Linux 32768–60999,
+macOS and Windows 49152–65535), so no socket the kernel numbers itself (a mock's udpout
+socket, an MQTT client) can take a port between the check and the caller's own bind; an
+ephemeral base once lost a fresh-clone test run to "Address already in use"."""
+
+
 def free_base_port(count: int, host: str = "127.0.0.1", stride: int = 1, tcp: bool = False) -> int:
     """A base port whose base + stride·i (i < count) are all free UDP (or TCP) ports, checked
-    by binding them: the mocks' UDP ports, or SITL-style TCP ports 10 apart."""
+    by binding them: the mocks' UDP ports, or SITL-style TCP ports 10 apart. Drawn at random
+    from `PORT_POOL`, so concurrent runs seldom try the same ones."""
+    if stride * (count - 1) >= len(PORT_POOL):
+        raise OSError(f"{count} ports {stride} apart do not fit in ports {PORT_POOL.start}–{PORT_POOL.stop - 1}")
     kind = socket.SOCK_STREAM if tcp else socket.SOCK_DGRAM
+    draw = random.SystemRandom()
     for _ in range(50):
-        with socket.socket(socket.AF_INET, kind) as probe:
-            probe.bind((host, 0))
-            base = probe.getsockname()[1]
-        if base + stride * (count - 1) > 65535:
-            continue
+        base = draw.randrange(PORT_POOL.start, PORT_POOL.stop - stride * (count - 1))
         socks = []
         try:
             for i in range(count):
