@@ -21,9 +21,10 @@ most data), and moves the Gaussian to the `ELITE` best with the spread smoothed 
 in the world model than that plan. Seeded: the same scenario, plan and seed
 give the same tuned plan.
 
-On benchmark-10mb the 196 steps of the plan become 184 after 25 iterations (600 flights,
-≈ 35 s on one core), and from 16 starts jittered ±5 m 181–189 where the plan takes
-192–199: the gain is in the plan, not in the one start it was tuned from.
+On benchmark-10mb the 196 steps of the plan become 183 after 25 iterations (600 flights,
+≈ 36 s on one core; `agrifleet plan --tune`), and from 16 starts jittered ±5 m
+(`agrifleet eval … --policy planner-tuned --episodes 16 --jitter 5 --seed 7`) 180–189 where
+the plan takes 192–199: the gain is in the plan, not in the one start it was tuned from.
 """
 
 from __future__ import annotations
